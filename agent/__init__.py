@@ -1,0 +1,1 @@
+"""huntswarm agent: one robot's mind (model, controller, estimators, protocol, process shell)."""

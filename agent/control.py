@@ -1,0 +1,147 @@
+"""Controller: group law (Eqs 100-103) -> desired acceleration -> optimal torques (Eqs 20-36).
+
+| symbol      | meaning                                              | unit    | eq      |
+|-------------|------------------------------------------------------|---------|---------|
+| q_dd_d      | desired acceleration of the robot centre             | m/s^2   | 98, 100 |
+| q_d_d       | desired velocity of the robot centre                 | m/s     | 28-29   |
+| a8          | a1^2 + a2^2                                          | -       | 25      |
+| a9, a10     | desired velocity in body axes (lateral, longitudinal)| m/s     | 30      |
+| b1..b4      | terms of the a9, a10 derivatives                     | -       | 32      |
+| Phi_d       | desired steering angle                               | rad     | 31      |
+| Phi_d_dot   | its rate                                             | rad/s   | 34      |
+| beta        | far/near gain blend                                  | -       | 102     |
+| D           | R_it - (R_t + delta)                                 | m       | 101     |
+
+Scalar functions use `math` (one robot per call: this is the per-tick hot path).
+Relative vectors follow Eq 99: r_ij = p_j - p_i, r_it = p_t - p_i.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agent.model import coefficients
+from agent.params import ControlParams, RobotParams
+
+
+def gain_blend(R_it: float, c: ControlParams) -> tuple[float, float]:
+    """Eqs 101-103: (k_p^t, k_d^t) blended between the far and near pairs."""
+    D = R_it - (c.R_t + c.delta)  # Eq 101
+    beta = (1.0 + math.tanh(D * c.a * c.a)) / 2.0  # Eq 102
+    kp_t = beta * c.kp_t_far + (1.0 - beta) * c.kp_t_near  # Eq 103
+    kd_t = beta * c.kd_t_far + (1.0 - beta) * c.kd_t_near
+    return kp_t, kd_t
+
+
+def desired_acceleration(
+    rel_team: np.ndarray, rel_target, a_t, R_R: float, c: ControlParams
+) -> tuple[float, float]:
+    """Eq 100: q_dd_di.
+
+    rel_team: (M, 4) rows [x_ij, x_dot_ij, y_ij, y_dot_ij] (teammate minus self), M >= 0.
+    rel_target: (4,) [x_it, x_dot_it, y_it, y_dot_it];  a_t: (2,) target acceleration.
+    """
+    ax = 0.0
+    ay = 0.0
+    two_sided = c.robot_spring == "two_sided"
+    for row in rel_team:
+        x, xd, y, yd = float(row[0]), float(row[1]), float(row[2]), float(row[3])
+        R = math.hypot(x, y)
+        if R > 1e-9 and (two_sided or R < R_R):
+            s = c.kp * (R - R_R) / R  # k_p (R_ij - R_R) e_ij
+            ax += s * x
+            ay += s * y
+        ax += c.kd * xd  # k_d (q_dot_j - q_dot_i): always on
+        ay += c.kd * yd
+    x, xd, y, yd = (float(v) for v in rel_target)
+    R_it = math.hypot(x, y)
+    kp_t, kd_t = gain_blend(R_it, c)
+    if R_it > 1e-9:
+        s = kp_t * (R_it - c.R_t) / R_it
+        ax += s * x
+        ay += s * y
+    ax += kd_t * xd + float(a_t[0])
+    ay += kd_t * yd + float(a_t[1])
+    return ax, ay
+
+
+def torques(
+    theta: float,
+    v: float,
+    phi: float,
+    q_d_d: tuple[float, float],
+    q_dd_d: tuple[float, float],
+    c: ControlParams,
+    r: RobotParams,
+) -> tuple[float, float, dict]:
+    """Eqs 25-35: ideal torques (u1, u2) that minimise ||q_dd - q_dd_d|| (Eq 20).
+
+    theta, v, Phi: own proprioception. q_d_d: desired velocity (Eqs 28-29).
+    Returns (u1, u2, info) with info = {"phi_d", "phi_d_dot"} for logging.
+    """
+    xd_d, yd_d = q_d_d
+    xdd_d, ydd_d = q_dd_d
+    k1 = r.inertia / (r.d * r.m)
+    a1, a2, a3, a4, a5, a6, a7 = (float(a) for a in coefficients(theta, phi, r.d, k1))
+    ct, st = math.cos(theta), math.sin(theta)
+    a9 = yd_d * ct - xd_d * st  # Eq 30
+    a10 = yd_d * st + xd_d * ct
+    b1 = ydd_d * ct - xdd_d * st  # Eq 32
+    b2 = -yd_d * st - xd_d * ct
+    b3 = ydd_d * st + xdd_d * ct
+    b4 = yd_d * ct - xd_d * st
+    theta_dot = v * a3
+    a9_dot = b1 + theta_dot * b2  # Eq 33
+    a10_dot = b3 + theta_dot * b4
+
+    a8 = a1 * a1 + a2 * a2
+    if c.steering_law == "paper":
+        # Eq 31: principal-branch arctan (a robot may reverse); Eq 34
+        phi_d = math.atan(2.0 * a9 / a10) if a10 != 0.0 else math.copysign(math.pi / 2, a9)
+        den = a10 * a10 + 4.0 * a9 * a9
+        phi_d_dot = 2.0 * (a9_dot * a10 - a10_dot * a9) / den if den > 0.0 else 0.0
+        behind, w = False, 1.0
+    else:
+        phi_d, phi_d_dot, behind, w = _smooth_steering(a9, a10, a9_dot, a10_dot, c, r)
+
+    tau1 = -c.k_phi * (phi - phi_d) + phi_d_dot  # Eq 35
+    tau1_eff = max(-r.tau1_max, min(r.tau1_max, tau1)) if c.tau2_with_saturated_tau1 else tau1
+    v_dot = (xdd_d * a1 + ydd_d * a2) / a8 + v * (a4 * a1 + a5 * a2) / a8 * tau1_eff  # Eq 25
+    if c.steering_law != "paper" and c.forward_only:
+        # never command reverse. A reference behind the body: if it is fast (a real need to
+        # go there), turn round front-first at full lock and turn_speed; if it is slow (noise
+        # around standstill), brake to a stop and wait. Otherwise brake instead of reversing.
+        if behind:
+            fast = a9 * a9 + a10 * a10 > c.turn_threshold * c.turn_threshold
+            v_dot = ((c.turn_speed if fast else 0.0) - v) / c.brake_time_s
+        else:
+            v_dot = max(v_dot, -v / c.brake_time_s)
+    tau2 = r.m * (v_dot * a6 + tau1_eff * v * a7)  # Eq 15 (= Eq 26 for the paper law)
+    return tau1, tau2, {"phi_d": phi_d, "phi_d_dot": phi_d_dot}
+
+
+def _smooth_steering(a9, a10, a9_dot, a10_dot, c: ControlParams, r: RobotParams):
+    """Ours (docs/PAPER.md, 'smooth steering'): Phi_d without the standstill singularity.
+
+    * Phi_d_dot of Eq 34 scales like |q_dd_d| / |q_d_d|: its denominator is regularised
+      with the squared speed floor, so it stays bounded as the reference speed goes to 0.
+    * Phi_d and Phi_d_dot are blended towards 0 (straight wheels) by w = s^2 / (s^2 + floor^2),
+      s the reference speed: at standstill there is no direction to steer for.
+    * forward_only: a reference behind the body (a10 < 0) is steered to front-first at the
+      atan2 branch, clipped to the steering stop, instead of the arctan branch that reverses.
+    Returns (Phi_d, Phi_d_dot, behind, w).
+    """
+    floor2 = c.speed_floor * c.speed_floor
+    speed2 = a9 * a9 + a10 * a10
+    w = speed2 / (speed2 + floor2)
+    lim = r.steer_limit
+    behind = c.forward_only and a10 < 0.0
+    if behind:
+        phi_d = max(-lim, min(lim, math.atan2(2.0 * a9, a10)))
+        phi_d_dot = 0.0
+    else:
+        phi_d = math.atan(2.0 * a9 / a10) if a10 != 0.0 else math.copysign(math.pi / 2, a9)
+        phi_d_dot = 2.0 * (a9_dot * a10 - a10_dot * a9) / (a10 * a10 + 4.0 * a9 * a9 + floor2)
+    return w * phi_d, w * phi_d_dot, behind, w

@@ -1,0 +1,211 @@
+"""Parameters of the paper (Table 1) as frozen dataclasses, one per scenario TOML table.
+
+Every default is the paper's Table 1 value unless marked "ours" (see docs/PAPER.md, the
+interpretation ledger). Derived quantities are properties, never stored defaults.
+
+| symbol     | field                 | meaning                                   | unit      | source        |
+|------------|-----------------------|-------------------------------------------|-----------|---------------|
+| dt         | run.dt_s              | discretisation step                       | s         | Table 1       |
+| m          | robot.m               | robot mass                                | kg        | Table 1       |
+| d          | robot.d               | centre to axle distance, L = 2d           | m         | Table 1       |
+| I          | robot.I               | yaw inertia about the centre              | kg m^2    | ours: m L^2/12|
+| tau1_max   | robot.tau1_max        | steering actuator limit (tau1 = Phi dot)  | N m (rad/s normalised) | Table 1 |
+| tau2_max   | robot.tau2_max        | driving actuator limit (tau2 = F1)        | N m (N normalised) | Table 1 |
+| rho        | robot.rho             | actuator filter time constant, Eq 38      | s         | Table 1       |
+| m_t        | target.m_t            | target mass                               | kg        | Table 1       |
+| c_t        | target.c_t            | target damping                            | N s/m     | Table 1       |
+| k_t        | target.k_t            | escape force gain, Eq 40                  | N m       | Table 1       |
+| sigma_t    | target.sigma_t        | force noise on target dynamics            | N sqrt(s) | Table 1       |
+| k_p, k_d   | control.kp, kd        | robot-robot spring / damper, Eq 100       | 1/s^2, 1/s| Table 1       |
+| k_p1^t ... | control.kp_t_far ...  | robot-target gains far / near, Eq 103     | 1/s^2, 1/s| Table 1       |
+| delta, a   | control.delta, a      | gain switching, Eqs 101-102               | m, 1/sqrt(m) | Table 1    |
+| k_Phi      | control.k_phi         | steering loop gain, Eq 35                 | 1/s       | Table 1       |
+| R_t        | control.R_t           | robot-target equilibrium distance         | m         | Table 1       |
+| R_R        | control.R_R           | robot-robot equilibrium distance          | m         | Table 1 / derived |
+| p_0, alpha | sensors.p0, alpha     | RSS model p0 + alpha ln R, Eq 43          | dB        | Table 1       |
+| sigma_p    | sensors.sigma_p       | RSS noise                                 | dB        | Table 1       |
+| sigma_Psi  | sensors.sigma_psi     | radio bearing noise                       | rad       | Table 1       |
+| sigma_theta,v,Phi | sensors.sigma_theta ... | payload noise, Eq 53              | rad, m/s, rad | Table 1   |
+| nu_tau     | sensors.sigma_tau     | payload torque noise, Eq 68               | N m       | ours (paper: "small") |
+| sigma_R    | sensors.sigma_R       | camera range noise, Eq 73                 | m         | Table 1       |
+| sigma_Psi  | sensors.sigma_psi_cam | camera bearing noise, Eq 73               | rad       | Table 1       |
+| sigma_x,y  | sensors.sigma_tracer_x/y | tracer noise, Eq 77                    | m         | Table 1       |
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+MODES = ("follow", "hunt", "cover")
+
+
+@dataclass(frozen=True)
+class RunParams:
+    """[run]: what is simulated and for how long."""
+
+    mode: str = "hunt"  # follow | hunt | cover
+    robots: int = 4  # number of robots at t = 0
+    duration_s: float = 120.0
+    dt_s: float = 0.05  # dt, Table 1
+    seed: int = 1
+    window_s: tuple[float, float] = (60.0, 110.0)  # evaluation window of the metrics
+
+    @property
+    def steps(self) -> int:
+        return int(round(self.duration_s / self.dt_s))
+
+
+@dataclass(frozen=True)
+class RobotParams:
+    """[robot]: the car of Eqs 1-18 and its actuators (Eqs 37-39)."""
+
+    m: float = 5.0  # kg, Table 1
+    d: float = 1.0  # m, Table 1 (L = 2d)
+    I: float | None = None  # kg m^2; None -> slender bar m L^2 / 12 (ours: not in Table 1)  # noqa: E741
+    tau1_max: float = 1.0  # Table 1
+    tau2_max: float = 5.0  # Table 1
+    rho: float = 0.2  # s, Table 1
+    steer_limit: float = math.pi / 2  # rad, Section 2: -pi/2 <= Phi <= pi/2
+    steering_stop: bool = True  # ours: mechanical stop at +-steer_limit (paper: none)
+
+    @property
+    def L(self) -> float:  # noqa: N802 - paper symbol
+        return 2.0 * self.d
+
+    @property
+    def inertia(self) -> float:
+        return self.m * self.L**2 / 12.0 if self.I is None else self.I
+
+
+@dataclass(frozen=True)
+class TargetParams:
+    """[target]: the escaping point mass of Eqs 40-42."""
+
+    m_t: float = 1.0  # kg
+    c_t: float = 1.0  # N s/m
+    k_t: float = 1.0  # N m
+    sigma_t: float = 0.05  # N sqrt(s): white force noise injected by the world
+
+
+@dataclass(frozen=True)
+class ControlParams:
+    """[control]: single-robot law (Eqs 20-36) and group law (Eqs 100-103)."""
+
+    kp: float = 6.0  # k_p robot-robot spring, Table 1
+    kd: float = 1.0  # k_d robot-robot damping, Table 1
+    kp_t_far: float = 0.5  # k_p1^t, Table 1 ("long distances")
+    kd_t_far: float = 4.0  # k_d1^t
+    kp_t_near: float = 3.0  # k_p2^t ("small distances")
+    kd_t_near: float = 3.0  # k_d2^t
+    delta: float = 2.0  # m, Eq 101
+    a: float = 2.0  # Eq 102
+    k_phi: float = 0.5  # 1/s, Eq 35
+    R_t: float = 5.0  # m
+    R_R: float | None = None  # m; None -> derived from mode (hunt 5 sqrt 2, cover 0.7 * that)
+    cover_factor: float = 0.7  # Section 10: covering R_R = 0.7 * 5 sqrt 2
+    hunt_slack: float = 0.95  # ours: hunting R_R = slack * 2 R_t sin(pi/N) (literal: 1.0)
+    # interpretations (docs/PAPER.md); each has a value that selects the literal paper reading
+    spacing: str = "fixed"  # fixed (paper: R_R for four robots) | by_count (2 R_t sin(pi/N))
+    robot_spring: str = "one_sided"  # one_sided (text after Eq 103) | two_sided (Eq 100 literal)
+    desired_velocity: str = "own_plus_accel"  # own_plus_accel | integrated (literal)
+    steering_law: str = "smooth"  # smooth (ours) | paper (Eqs 31-35 literal)
+    tau2_with_saturated_tau1: bool = True  # ours; False: Eq 26 with the ideal tau1 (literal)
+    # parameters of the "smooth" law (ours, docs/PAPER.md); unused by steering_law = "paper"
+    speed_floor: float = 0.3  # m/s: reference speed below which Phi_d is blended to 0
+    horizon_s: float = 1.0  # s: steering reference = own velocity + q_dd_d * horizon_s
+    forward_only: bool = True  # never command reverse: brake to 0 and turn front-first
+    brake_time_s: float = 0.5  # s: v_dot >= -v / brake_time_s when forward_only
+    turn_threshold: float = 2.5  # m/s: a reference behind faster than this -> turn round
+    turn_speed: float = 0.5  # m/s: forward speed while turning round at full lock
+
+    def R_R_for(self, mode: str, n_robots: int) -> float:  # noqa: N802
+        """Robot-robot equilibrium distance for `mode` with `n_robots` in the group."""
+        if self.R_R is not None and self.spacing == "fixed":
+            return self.R_R
+        if self.spacing == "fixed" or n_robots < 2:
+            n = 4
+        else:
+            n = n_robots
+        base = 2.0 * self.R_t * math.sin(math.pi / n)  # = 5 sqrt 2 for n = 4
+        if mode == "cover":
+            base *= self.cover_factor
+        elif mode == "hunt":
+            base *= self.hunt_slack
+        return base
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """[sensors]: noise of every sensor (Eqs 43-44, 53, 68, 73-77), Table 1."""
+
+    p0: float = 1.0  # dB, Eq 43
+    alpha: float = 5.0 / math.log(10.0)  # dB, Eq 43
+    sigma_p: float = 0.2  # dB
+    sigma_psi: float = 0.05  # rad, radio bearing
+    sigma_theta: float = 0.01  # rad, payload
+    sigma_v: float = 0.01  # m/s, payload
+    sigma_phi: float = 0.01  # rad, payload
+    sigma_tau: float = 0.01  # payload torques (ours: paper says "small")
+    sigma_R: float = 0.1  # m, camera range
+    sigma_psi_cam: float = 0.05  # rad, camera bearing
+    sigma_tracer_x: float = 1.0  # m
+    sigma_tracer_y: float = 1.0  # m
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """[estimator]: the EKF bank of Eqs 45-96."""
+
+    # continuous white-noise spectral density on teammate accelerations / angle rates.
+    # Eq 59 sets R_1^ij = 0 (literal: 0.0); ours is small but non-zero (PAPER-NOTES).
+    teammate_accel_noise: float = 0.0005  # (m/s^2)^2 s on x_dot, y_dot and v; rad^2/s on theta_dot, Phi
+    target_sigma_t: float = 0.05  # sigma_t used in Eq 93
+    teammate_timeout_s: float = 1.0  # drop a teammate filter after this long without a packet
+    initial_velocity_sigma: float = 1.0  # m/s, prior on relative velocities at filter start
+
+
+@dataclass(frozen=True)
+class InitialParams:
+    """[initial]: initial conditions. Empty robot list -> the seeded spawn rule."""
+
+    target: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # x, x_dot, y, y_dot
+    # each robot: (x, y, theta_deg, v, Phi_deg); robots beyond the list use the spawn rule
+    robots: tuple[tuple[float, float, float, float, float], ...] = ()
+    spawn_center: tuple[float, float] = (-16.0, 0.0)  # m
+    spawn_half_extent: tuple[float, float] = (5.0, 8.0)  # m, uniform box around the centre
+    spawn_heading_spread_deg: float = 45.0  # heading ~ U(-spread, spread) towards +x
+    spawn_min_separation: float = 3.0  # m
+
+
+@dataclass(frozen=True)
+class ScheduleParams:
+    """[schedule]: deterministic membership changes for the in-process runner."""
+
+    # each event: (t_s, "join" | "leave", robot index); joins spawn by the spawn rule
+    events: tuple[tuple[float, str, int], ...] = ()
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = "hunt"
+    run: RunParams = field(default_factory=RunParams)
+    robot: RobotParams = field(default_factory=RobotParams)
+    target: TargetParams = field(default_factory=TargetParams)
+    control: ControlParams = field(default_factory=ControlParams)
+    sensors: SensorParams = field(default_factory=SensorParams)
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    initial: InitialParams = field(default_factory=InitialParams)
+    schedule: ScheduleParams = field(default_factory=ScheduleParams)
+
+
+TABLES = {
+    "run": RunParams,
+    "robot": RobotParams,
+    "target": TargetParams,
+    "control": ControlParams,
+    "sensors": SensorParams,
+    "estimator": EstimatorParams,
+    "initial": InitialParams,
+    "schedule": ScheduleParams,
+}

@@ -1,0 +1,1 @@
+"""huntswarm tools: scenarios, in-process runner, metrics, plots, CLI."""

@@ -1,0 +1,58 @@
+"""RunLog: everything a run produced, as arrays. The one input of metrics and plots.
+
+The in-process runner (`tools.sim`), the distributed launcher and the MCAP reader all build a
+RunLog, so `hunt sim`, `hunt up` and `hunt report` compute their numbers with one code path.
+
+Shapes (K ticks, N robot slots; a slot is NaN while that robot is absent):
+    t            (K,)         s, time of tick k (t[0] = 0)
+    robots       (K, N, 8)    true robot states [x, x_dot, y, y_dot, theta, theta_dot, v, Phi]
+    target       (K, 4)       true target state [x, x_dot, y, y_dot]
+    u            (K, N, 2)    ideal commanded torques [u1, u2] of tick k (controller output)
+    tau          (K, N, 2)    applied torques after saturation + filter (Eqs 37-39)
+    force        (K, 2)       true escape force F_t (Eq 41)
+    est_rel      (K, N, N, 2) robot i's estimate of p_j - p_i (NaN where i has no filter for j)
+    est_target   (K, N, 4)    robot i's estimate of X_it = X_t - X_Ci (Eq 76)
+    est_force    (K, N, 2)    robot i's estimate of F_t (Eq 90)
+    membership   list of {"t_s": float, "robot": int, "event": "join" | "leave"}
+Row k holds the state at t[k] and what the agents computed from the sense message of tick k.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class RunLog:
+    t: np.ndarray
+    robots: np.ndarray
+    target: np.ndarray
+    u: np.ndarray
+    tau: np.ndarray
+    force: np.ndarray
+    est_rel: np.ndarray
+    est_target: np.ndarray
+    est_force: np.ndarray
+    membership: list[dict] = field(default_factory=list)
+    # run facts for the summary (filled by whoever produced the log)
+    scenario: str = ""
+    seed: int = 0
+    clock: str = "inprocess"
+    window_s: tuple[float, float] = (60.0, 110.0)
+    R_t: float = 5.0
+    L: float = 2.0
+    tau1_max: float = 1.0
+    tau2_max: float = 5.0
+    k_t: float = 1.0
+    c_t: float = 1.0
+
+    @property
+    def n_slots(self) -> int:
+        return self.robots.shape[1]
+
+    def save_trajectory(self, path: str | Path) -> None:
+        """`--trajectory FILE.npz`: the true states only (t, robots, target)."""
+        np.savez(path, t=self.t, robots=self.robots, target=self.target)

@@ -1,0 +1,1 @@
+"""huntswarm world: true physics, the escaping target, sensors and the radio medium."""

@@ -1,0 +1,170 @@
+"""The world as a pure state machine (no clock, no network): bodies, actuators, noise, medium.
+
+One tick k, driven by whoever owns the clock (the in-process runner or world/node.py):
+    senses = world.sense()            # Sense for every live robot, state at t_k
+    ... robots answer with Actuate_k and Radio_k ...
+    world.radio(radios)               # the medium: receptions delivered with sense_{k+1}
+    world.step(commands)              # actuators (Eqs 37-39) + RK4 to t_{k+1}
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from agent import model
+from agent.estimate import Reception
+from agent.params import Scenario
+from agent.protocol import Radio, Sense
+from world import sensors
+from world.physics import step_bodies
+from world.target import escape_force, force_noise
+
+# spawn keys of the per-entity generators (SeedSequence(seed, spawn_key=...))
+KEY_TARGET = 0
+KEY_SENSORS = 1
+KEY_SPAWN = 2
+
+
+def generator(seed: int, *key: int) -> np.random.Generator:
+    return np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=key)))
+
+
+class World:
+    def __init__(self, sc: Scenario, seed: int | None = None):
+        self.sc = sc
+        self.seed = sc.run.seed if seed is None else seed
+        self.dt = sc.run.dt_s
+        self.k = 0
+        self.robots: dict[int, np.ndarray] = {}
+        self.tau: dict[int, np.ndarray] = {}
+        self.u_prev: dict[int, np.ndarray] = {}
+        self.target = np.array(sc.initial.target, dtype=float)
+        self.rng_target = generator(self.seed, KEY_TARGET)
+        self.rng_sensors: dict[int, np.random.Generator] = {}
+        self.pending: dict[int, list[Reception]] = {}
+        self.rejected_commands = 0
+
+    @property
+    def t(self) -> float:
+        return self.k * self.dt
+
+    # ------------------------------------------------------------------ membership
+    def spawn_state(self, robot: int) -> np.ndarray:
+        """Initial state of `robot`: from [initial].robots if listed, else the spawn rule.
+
+        Spawn rule: uniform in a box of half extents spawn_half_extent around
+        target + spawn_center, heading U(-spread, spread) (0 = +x), v = 0, Phi = 0, at least
+        spawn_min_separation from every present robot (rejection sampling, 200 tries).
+        """
+        ini = self.sc.initial
+        rp = self.sc.robot
+        if robot < len(ini.robots):
+            x, y, th_deg, v, ph_deg = ini.robots[robot]
+            X = np.array([x, 0.0, y, 0.0, math.radians(th_deg), 0.0, v, math.radians(ph_deg)])
+            return model.project_to_constraints(X, rp)
+        rng = generator(self.seed, KEY_SPAWN, robot)
+        cx = self.target[0] + ini.spawn_center[0]
+        cy = self.target[2] + ini.spawn_center[1]
+        others = [s[[0, 2]] for s in self.robots.values()]
+        for _ in range(200):
+            x = cx + rng.uniform(-ini.spawn_half_extent[0], ini.spawn_half_extent[0])
+            y = cy + rng.uniform(-ini.spawn_half_extent[1], ini.spawn_half_extent[1])
+            if all(math.hypot(x - o[0], y - o[1]) >= ini.spawn_min_separation for o in others):
+                break
+        th = math.radians(rng.uniform(-ini.spawn_heading_spread_deg, ini.spawn_heading_spread_deg))
+        return np.array([x, 0.0, y, 0.0, th, 0.0, 0.0, 0.0])
+
+    def add_robot(self, robot: int, state: np.ndarray | None = None) -> np.ndarray:
+        if robot in self.robots:
+            raise ValueError(f"robot id {robot} is already in the run")
+        X = self.spawn_state(robot) if state is None else np.asarray(state, dtype=float)
+        self.robots[robot] = X
+        self.tau[robot] = np.zeros(2)
+        self.u_prev[robot] = np.zeros(2)
+        self.rng_sensors[robot] = generator(self.seed, KEY_SENSORS, robot)
+        self.pending[robot] = []
+        return X
+
+    def remove_robot(self, robot: int) -> None:
+        for d in (self.robots, self.tau, self.u_prev, self.rng_sensors, self.pending):
+            d.pop(robot, None)
+        for lst in self.pending.values():
+            lst[:] = [r for r in lst if r.sender != robot]
+
+    def ids(self) -> list[int]:
+        return sorted(self.robots)
+
+    # ------------------------------------------------------------------ tick
+    def sense(self) -> dict[int, Sense]:
+        """Sense_k for every live robot (sorted ids; noise from each robot's own generator)."""
+        s = self.sc.sensors
+        txy = (self.target[0], self.target[2])
+        n = len(self.robots)
+        out = {}
+        for i in self.ids():
+            X = self.robots[i]
+            rng = self.rng_sensors[i]
+            rxy = (X[0], X[2])
+            out[i] = Sense(
+                robot=i,
+                k=self.k,
+                t_s=self.t,
+                theta=float(X[4]),
+                v=float(X[6]),
+                phi=float(X[7]),
+                tau_prev=(float(self.tau[i][0]), float(self.tau[i][1])),
+                u_prev=(float(self.u_prev[i][0]), float(self.u_prev[i][1])),
+                camera=sensors.camera(rxy, txy, rng, s),
+                tracer=sensors.tracer(rxy, txy, rng, s),
+                receptions=tuple(self.pending[i]),
+                n_alive=n,
+            )
+            self.pending[i] = []
+        return out
+
+    def radio(self, radios: list[Radio]) -> None:
+        """The medium: each broadcast of tick k reaches every other live robot, measured on
+        the geometry of t_k, delivered with sense_{k+1}."""
+        s = self.sc.sensors
+        by_sender = sorted((r for r in radios if r.robot in self.robots), key=lambda r: r.robot)
+        for i in self.ids():
+            Xi = self.robots[i]
+            rng = self.rng_sensors[i]
+            for r in by_sender:
+                if r.robot == i:
+                    continue
+                Xj = self.robots[r.robot]
+                payload = (r.theta, r.v, r.phi, r.tau[0], r.tau[1])
+                self.pending[i].append(
+                    sensors.reception((Xi[0], Xi[2]), (Xj[0], Xj[2]), r.robot, payload, rng, s)
+                )
+
+    def step(self, commands: dict[int, tuple[float, float]]) -> None:
+        """Actuators then RK4 to t_{k+1}. A missing or non-finite command holds u_{k-1}."""
+        rp = self.sc.robot
+        ids = self.ids()
+        for i in ids:
+            u = commands.get(i)
+            if u is None or not (math.isfinite(u[0]) and math.isfinite(u[1])):
+                if u is not None:
+                    self.rejected_commands += 1
+                u = self.u_prev[i]
+            u = np.asarray(u, dtype=float)
+            self.tau[i] = model.actuator_step(self.tau[i], self.u_prev[i], u, self.dt, rp)
+            self.u_prev[i] = u
+        noise = force_noise(self.rng_target, self.sc.target, self.dt)
+        R = np.array([self.robots[i] for i in ids]).reshape(len(ids), 8)
+        T = np.array([self.tau[i] for i in ids]).reshape(len(ids), 2)
+        R, self.target = step_bodies(R, self.target, T, noise, self.dt, rp, self.sc.target)
+        for n, i in enumerate(ids):
+            self.robots[i] = R[n]
+        self.k += 1
+
+    def true_force(self) -> np.ndarray:
+        ids = self.ids()
+        if not ids:
+            return np.zeros(2)
+        xy = np.array([[self.robots[i][0], self.robots[i][2]] for i in ids])
+        return escape_force(xy, (self.target[0], self.target[2]))

@@ -1,0 +1,36 @@
+"""The escaping target, Eqs 40-42.
+
+| symbol | meaning                               | unit      | eq |
+|--------|---------------------------------------|-----------|----|
+| X_t    | [x_t, x_dot_t, y_t, y_dot_t]           | m, m/s    | 75 |
+| F_t    | sum_i r_it / |r_it|^2, r_it = p_t-p_i | 1/m (x k_t = N) | 41, 42 |
+| m_t    | mass                                  | kg        | 40 |
+| c_t    | damping                               | N s/m     | 40 |
+| k_t    | escape force gain                     | N m       | 40 |
+| w      | white force noise, sigma_t            | N sqrt(s) | Table 1 |
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from agent.params import TargetParams
+
+
+def escape_force(robot_xy: np.ndarray, target_xy) -> np.ndarray:
+    """Eq 41: F_t = sum_i r_it / |r_it|^2 over present robots. robot_xy (N, 2) -> (2,)."""
+    r = np.asarray(target_xy)[None, :] - robot_xy  # Eq 42
+    d2 = np.sum(r * r, axis=1)
+    return np.sum(r / d2[:, None], axis=0)
+
+
+def target_derivative(X_t: np.ndarray, F_t, noise_force, tp: TargetParams) -> np.ndarray:
+    """Eq 40 with force noise: m_t q_dd_t = k_t (F_t + w) - c_t q_dot_t. X_t (4,) -> (4,)."""
+    ax = (tp.k_t * (F_t[0] + noise_force[0]) - tp.c_t * X_t[1]) / tp.m_t
+    ay = (tp.k_t * (F_t[1] + noise_force[1]) - tp.c_t * X_t[3]) / tp.m_t
+    return np.array([X_t[1], ax, X_t[3], ay])
+
+
+def force_noise(rng: np.random.Generator, tp: TargetParams, dt: float) -> np.ndarray:
+    """Zero-order-hold sample of white noise of density sigma_t^2: variance sigma_t^2 / dt."""
+    return rng.normal(0.0, tp.sigma_t / np.sqrt(dt), size=2)
