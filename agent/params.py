@@ -106,7 +106,7 @@ class ControlParams:
     cover_factor: float = 0.7  # Section 10: covering R_R = 0.7 * 5 sqrt 2
     hunt_slack: float = 0.95  # ours: hunting R_R = slack * 2 R_t sin(pi/N) (literal: 1.0)
     # interpretations (docs/PAPER.md); each has a value that selects the literal paper reading
-    spacing: str = "fixed"  # fixed (paper: R_R for four robots) | by_count (2 R_t sin(pi/N))
+    spacing: str = "by_count"  # by_count (ours: 2 R_t sin(pi/N), N = 1 + teammates heard) | fixed (paper)
     robot_spring: str = "one_sided"  # one_sided (text after Eq 103) | two_sided (Eq 100 literal)
     desired_velocity: str = "own_plus_accel"  # own_plus_accel | integrated (literal)
     steering_law: str = "smooth"  # smooth (ours) | paper (Eqs 31-35 literal)

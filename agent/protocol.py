@@ -1,4 +1,4 @@
-"""Messages between the world and the robots. Frozen dataclasses, SI field names.
+"""Messages between the world and the robots: frozen dataclasses, msgpack on the wire.
 
 Per tick k (dt = run.dt_s):
     world -> robot i : Sense    (own proprioception at t_k, camera + tracer of t_k, radio
@@ -7,15 +7,74 @@ Per tick k (dt = run.dt_s):
                        Radio    (broadcast payload: theta, v, Phi at t_k and the torque the
                                  actuator applies over [t_k, t_k+1])
                        Estimate (for the recorder only)
+    world -> all     : Clock    (k, t, state of the run), Truth (recorder/launcher only)
+    robot -> world   : JoinRequest (a query on world/join), answered by JoinReply
+
+Wire format: a msgpack map {"schema": "hunt.Sense", "version": 1, "seq": n, "stamp_ns": t, ...fields}.
+`decode` checks every field (type, shape, finiteness, ranges, sizes) and raises
+ProtocolError naming the field; a node counts and drops such a message, never crashes.
+Floats travel as float64, so a message decodes to exactly the values that were encoded.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
+from typing import Any
+
+import msgpack
 
 from agent.estimate import Reception
 
 SCHEMA_VERSION = 1
+MAX_ITEMS = 4096  # longest list accepted in any field (robots, receptions, teammates)
+MAX_BYTES = 4 * 1024 * 1024  # largest message accepted
+MAX_ROBOT_ID = 1_000_000
+
+
+class ProtocolError(ValueError):
+    """A message that does not decode to a valid value; the text names the field."""
+
+
+# ---------------------------------------------------------------- key expressions
+
+
+def key_root(run: str) -> str:
+    return f"hunt/{run}"
+
+
+def key_robot(run: str, robot: int | str, topic: str) -> str:
+    """hunt/<run>/robot/<id>/{sense,radio,actuate,estimate}; robot may be '*'."""
+    return f"hunt/{run}/robot/{robot}/{topic}"
+
+
+def key_world(run: str, topic: str) -> str:
+    """hunt/<run>/world/{clock,truth,join,alive}."""
+    return f"hunt/{run}/world/{topic}"
+
+
+def key_alive(run: str, robot: int | str) -> str:
+    return f"hunt/{run}/alive/robot/{robot}"
+
+
+def key_log(run: str, source: str) -> str:
+    return f"hunt/{run}/log/{source}"
+
+
+def robot_from_key(key: str) -> int | None:
+    """The <id> of hunt/<run>/robot/<id>/... or hunt/<run>/alive/robot/<id>; None if absent."""
+    parts = str(key).split("/")
+    for n, p in enumerate(parts[:-1]):
+        if p == "robot":
+            try:
+                return int(parts[n + 1])
+            except ValueError:
+                return None
+    return None
+
+
+# ---------------------------------------------------------------- messages
 
 
 @dataclass(frozen=True)
@@ -57,5 +116,295 @@ class Estimate:
     k: int
     teammates: tuple[int, ...]
     rel_pos: tuple[tuple[float, float], ...]  # p_j - p_i per teammate
-    target: tuple[float, float, float, float]  # X_hat_it
+    target: tuple[float, float, float, float]  # X_hat_it (NaN before the first camera fix)
     force: tuple[float, float]  # F_hat_t^i
+
+
+@dataclass(frozen=True)
+class Clock:
+    k: int
+    t_s: float
+    state: str  # "waiting" | "running" | "done"
+    robots: tuple[int, ...]  # live robots at tick k
+
+
+@dataclass(frozen=True)
+class Truth:
+    """True state at t_k and what the world applied over [t_k, t_k+1] (recorder only)."""
+
+    k: int
+    t_s: float
+    robots: tuple[int, ...]
+    states: tuple[tuple[float, ...], ...]  # (N, 8)
+    u: tuple[tuple[float, float], ...]  # (N, 2) ideal command applied at tick k
+    tau: tuple[tuple[float, float], ...]  # (N, 2) applied torque over [t_k, t_k+1] (NaN at the end)
+    target: tuple[float, float, float, float]
+    force: tuple[float, float]
+    events: tuple[tuple[float, int, str], ...]  # membership events at this tick (t_s, robot, kind)
+
+
+@dataclass(frozen=True)
+class Stats:
+    """The world's message counts at the end of a run."""
+
+    rejected: int  # malformed, impersonating or unknown-robot messages dropped
+    late: int  # commands that missed their tick (held instead)
+    rejected_commands: int  # non-finite torques refused before the physics
+    latency_p50_ms: float  # sense sent -> actuate received (NaN if none)
+    latency_p99_ms: float
+
+
+@dataclass(frozen=True)
+class JoinRequest:
+    robot: int  # requested id, -1 = assign one
+    nonce: str  # identifies the asking process in the world's log
+
+
+@dataclass(frozen=True)
+class JoinReply:
+    accepted: bool
+    robot: int
+    reason: str
+    scenario: dict  # agent.scenario.scenario_to_dict of the world's scenario
+    clock: str  # "lockstep" | "realtime"
+
+
+# per message type: fields whose floats may be NaN (all others must be finite)
+_NAN_OK = {"Estimate": {"target", "force", "rel_pos"}, "Truth": {"tau"}, "Stats": {"latency_p50_ms", "latency_p99_ms"}}
+# (field, minimum, maximum) range checks
+_RANGES = {
+    "robot": (0, MAX_ROBOT_ID),
+    "k": (0, 2**62),
+    "n_alive": (0, MAX_ROBOT_ID),
+}
+MESSAGE_TYPES = {
+    c.__name__: c for c in (Sense, Actuate, Radio, Estimate, Clock, Truth, Stats, JoinRequest, JoinReply)
+}
+
+
+def schema_name(cls_or_msg) -> str:
+    cls = cls_or_msg if isinstance(cls_or_msg, type) else type(cls_or_msg)
+    return f"hunt.{cls.__name__}"
+
+
+def _plain(value):
+    if isinstance(value, Reception):
+        return [value.sender, value.rss, value.psi, value.theta, value.v, value.phi, value.tau1, value.tau2]
+    if isinstance(value, (tuple, list)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def to_wire(msg) -> dict:
+    """The map that goes on the wire, without the envelope (also the JSON of the recorder)."""
+    return {f.name: _plain(getattr(msg, f.name)) for f in dataclasses.fields(msg)}
+
+
+def encode(msg, seq: int = 0, stamp_ns: int = 0) -> bytes:
+    body = {"schema": schema_name(msg), "version": SCHEMA_VERSION, "seq": int(seq), "stamp_ns": int(stamp_ns)}
+    body.update(to_wire(msg))
+    return msgpack.packb(body, use_bin_type=True)
+
+
+# ---------------------------------------------------------------- validation
+
+
+def _fail(path: str, what: str, value) -> ProtocolError:
+    text = repr(value)
+    if len(text) > 60:
+        text = text[:57] + "..."
+    return ProtocolError(f"field '{path}': {what}, got {text}")
+
+
+def _float(v, path, nan_ok=False) -> float:
+    if isinstance(v, bool) or not isinstance(v, (float, int)):
+        raise _fail(path, "expected a number", v)
+    f = float(v)
+    if not nan_ok and not math.isfinite(f):
+        raise _fail(path, "expected a finite number", v)
+    if nan_ok and math.isinf(f):
+        raise _fail(path, "expected a finite number or NaN", v)
+    return f
+
+
+def _int(v, path) -> int:
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise _fail(path, "expected an integer", v)
+    lo_hi = _RANGES.get(path.split(".")[-1].split("[")[0])
+    if lo_hi is not None and not (lo_hi[0] <= v <= lo_hi[1]):
+        raise _fail(path, f"out of range [{lo_hi[0]}, {lo_hi[1]}]", v)
+    return v
+
+
+def _list(v, path, n: int | None = None) -> list:
+    if not isinstance(v, (list, tuple)):
+        raise _fail(path, "expected a list", v)
+    if len(v) > MAX_ITEMS:
+        raise _fail(path, f"list longer than {MAX_ITEMS}", f"<{len(v)} items>")
+    if n is not None and len(v) != n:
+        raise _fail(path, f"expected {n} items", v)
+    return list(v)
+
+
+def _floats(v, path, n, nan_ok=False) -> tuple[float, ...]:
+    return tuple(_float(x, f"{path}[{i}]", nan_ok) for i, x in enumerate(_list(v, path, n)))
+
+
+def _str(v, path, choices=None, max_len=256) -> str:
+    if not isinstance(v, str):
+        raise _fail(path, "expected a string", v)
+    if len(v) > max_len:
+        raise _fail(path, f"string longer than {max_len}", v)
+    if choices is not None and v not in choices:
+        raise _fail(path, f"expected one of {choices}", v)
+    return v
+
+
+def _reception(v, path) -> Reception:
+    items = _list(v, path, 8)
+    sender = _int(items[0], f"{path}[0]")
+    if sender < 0:
+        raise _fail(f"{path}[0]", "sender id must be >= 0", sender)
+    f = [_float(x, f"{path}[{i + 1}]") for i, x in enumerate(items[1:])]
+    return Reception(sender, *f)
+
+
+def _decode_fields(name: str, d: dict):
+    nan_ok = _NAN_OK.get(name, set())
+    g = d.get
+    if name == "Sense":
+        cam, tr = g("camera"), g("tracer")
+        return Sense(
+            robot=_int(g("robot"), "robot"),
+            k=_int(g("k"), "k"),
+            t_s=_float(g("t_s"), "t_s"),
+            theta=_float(g("theta"), "theta"),
+            v=_float(g("v"), "v"),
+            phi=_float(g("phi"), "phi"),
+            tau_prev=_floats(g("tau_prev"), "tau_prev", 2),
+            u_prev=_floats(g("u_prev"), "u_prev", 2),
+            camera=None if cam is None else _floats(cam, "camera", 2),
+            tracer=None if tr is None else _floats(tr, "tracer", 2),
+            receptions=tuple(
+                _reception(r, f"receptions[{i}]") for i, r in enumerate(_list(g("receptions"), "receptions"))
+            ),
+            n_alive=_int(g("n_alive"), "n_alive"),
+        )
+    if name == "Actuate":
+        return Actuate(robot=_int(g("robot"), "robot"), k=_int(g("k"), "k"), u=_floats(g("u"), "u", 2))
+    if name == "Radio":
+        return Radio(
+            robot=_int(g("robot"), "robot"),
+            k=_int(g("k"), "k"),
+            theta=_float(g("theta"), "theta"),
+            v=_float(g("v"), "v"),
+            phi=_float(g("phi"), "phi"),
+            tau=_floats(g("tau"), "tau", 2),
+        )
+    if name == "Estimate":
+        mates = tuple(_int(x, f"teammates[{i}]") for i, x in enumerate(_list(g("teammates"), "teammates")))
+        rel = _list(g("rel_pos"), "rel_pos", len(mates))
+        return Estimate(
+            robot=_int(g("robot"), "robot"),
+            k=_int(g("k"), "k"),
+            teammates=mates,
+            rel_pos=tuple(_floats(p, f"rel_pos[{i}]", 2, "rel_pos" in nan_ok) for i, p in enumerate(rel)),
+            target=_floats(g("target"), "target", 4, True),
+            force=_floats(g("force"), "force", 2, True),
+        )
+    if name == "Clock":
+        return Clock(
+            k=_int(g("k"), "k"),
+            t_s=_float(g("t_s"), "t_s"),
+            state=_str(g("state"), "state", ("waiting", "running", "done")),
+            robots=tuple(_int(x, f"robots[{i}]") for i, x in enumerate(_list(g("robots"), "robots"))),
+        )
+    if name == "Truth":
+        ids = tuple(_int(x, f"robots[{i}]") for i, x in enumerate(_list(g("robots"), "robots")))
+        n = len(ids)
+        return Truth(
+            k=_int(g("k"), "k"),
+            t_s=_float(g("t_s"), "t_s"),
+            robots=ids,
+            states=tuple(_floats(s, f"states[{i}]", 8) for i, s in enumerate(_list(g("states"), "states", n))),
+            u=tuple(_floats(s, f"u[{i}]", 2) for i, s in enumerate(_list(g("u"), "u", n))),
+            tau=tuple(_floats(s, f"tau[{i}]", 2, True) for i, s in enumerate(_list(g("tau"), "tau", n))),
+            target=_floats(g("target"), "target", 4),
+            force=_floats(g("force"), "force", 2),
+            events=tuple(
+                (
+                    _float(_list(e, f"events[{i}]", 3)[0], f"events[{i}][0]"),
+                    _int(e[1], f"events[{i}][1]"),
+                    _str(e[2], f"events[{i}][2]", ("join", "leave")),
+                )
+                for i, e in enumerate(_list(g("events"), "events"))
+            ),
+        )
+    if name == "Stats":
+        return Stats(
+            rejected=_int(g("rejected"), "rejected"),
+            late=_int(g("late"), "late"),
+            rejected_commands=_int(g("rejected_commands"), "rejected_commands"),
+            latency_p50_ms=_float(g("latency_p50_ms"), "latency_p50_ms", True),
+            latency_p99_ms=_float(g("latency_p99_ms"), "latency_p99_ms", True),
+        )
+    if name == "JoinRequest":
+        robot = g("robot")
+        robot = -1 if robot == -1 and not isinstance(robot, bool) else _int(robot, "robot")
+        return JoinRequest(robot=robot, nonce=_str(g("nonce"), "nonce"))
+    if name == "JoinReply":
+        sc = g("scenario")
+        if not isinstance(sc, dict):
+            raise _fail("scenario", "expected a map", sc)
+        return JoinReply(
+            accepted=_bool(g("accepted"), "accepted"),
+            robot=_int(g("robot"), "robot"),
+            reason=_str(g("reason"), "reason", max_len=1024),
+            scenario=sc,
+            clock=_str(g("clock"), "clock", ("lockstep", "realtime")),
+        )
+    raise ProtocolError(f"field 'schema': unknown message type {name!r}")
+
+
+def _bool(v, path) -> bool:
+    if not isinstance(v, bool):
+        raise _fail(path, "expected true or false", v)
+    return v
+
+
+def decode(data: bytes, expect: type | None = None) -> tuple[Any, int, int]:
+    """bytes -> (message, seq, stamp_ns). Raises ProtocolError naming the bad field."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise ProtocolError("field '<message>': expected bytes")
+    if len(data) > MAX_BYTES:
+        raise ProtocolError(f"field '<message>': larger than {MAX_BYTES} bytes ({len(data)})")
+    try:
+        d = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types on garbage
+        raise ProtocolError(f"field '<message>': not msgpack ({type(exc).__name__})") from None
+    if not isinstance(d, dict):
+        raise _fail("<message>", "expected a map", d)
+    schema = d.get("schema")
+    if not isinstance(schema, str) or not schema.startswith("hunt."):
+        raise _fail("schema", "expected 'hunt.<Type>'", schema)
+    name = schema[5:]
+    if name not in MESSAGE_TYPES:
+        raise _fail("schema", "unknown message type", schema)
+    if expect is not None and name != expect.__name__:
+        raise _fail("schema", f"expected {schema_name(expect)}", schema)
+    version = d.get("version")
+    if version != SCHEMA_VERSION:
+        raise _fail("version", f"unsupported schema version (this build speaks {SCHEMA_VERSION})", version)
+    seq = d.get("seq", 0)
+    stamp = d.get("stamp_ns", 0)
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+        raise _fail("seq", "expected a non-negative integer", seq)
+    if isinstance(stamp, bool) or not isinstance(stamp, int):
+        raise _fail("stamp_ns", "expected an integer", stamp)
+    try:
+        msg = _decode_fields(name, d)
+    except ProtocolError:
+        raise
+    except (TypeError, ValueError, IndexError, KeyError, OverflowError) as exc:
+        raise ProtocolError(f"field '<{name}>': malformed ({exc})") from None
+    return msg, seq, stamp

@@ -1,4 +1,4 @@
-"""The `hunt` command line. For now one subcommand: `hunt sim SCENARIO`, the in-process run.
+"""The `hunt` command line: `sim` (in-process), `up` (processes over Zenoh), `world`, `agent`, `router`.
 
 Exit status: 0 success, 2 bad usage or scenario (one line "hunt: error: ..." on stderr),
 1 an output file could not be written, 130 interrupted.
@@ -33,46 +33,32 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
-        prog=PROG,
-        description="Decentralized car-like multi-robot pursuit (follow, hunt, cover).",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    sim = sub.add_parser(
-        "sim",
-        help="run a scenario in one process (no network) and print its metrics",
-        description=(
-            "Run SCENARIO in one process with no network and print a summary of its metrics. "
-            "Overrides apply in this order: the scenario file, each --set, then --robots, "
-            "--duration and --seed."
-        ),
-    )
-    sim.add_argument(
+def _scenario_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
         "scenario",
         metavar="SCENARIO",
         help=f"a built-in scenario ({', '.join(BUILTINS)}) or the path of a .toml scenario file",
     )
-    sim.add_argument(
+    p.add_argument(
         "--robots",
         type=int,
         metavar="N",
         help="number of robots at t = 0 (sets run.robots; default: the scenario's value); "
         "robots beyond initial.robots start by the seeded spawn rule",
     )
-    sim.add_argument(
+    p.add_argument(
         "--duration",
         type=float,
         metavar="S",
         help="simulated time in seconds (sets run.duration_s; default: the scenario's value)",
     )
-    sim.add_argument(
+    p.add_argument(
         "--seed",
         type=int,
         metavar="K",
         help="random seed, >= 0 (sets run.seed; default: the scenario's value)",
     )
-    sim.add_argument(
+    p.add_argument(
         "--set",
         dest="sets",
         action="append",
@@ -82,23 +68,146 @@ def build_parser() -> argparse.ArgumentParser:
         "--set 'run.window_s=[50, 100]'; VALUE is read as TOML, else as a bare string; "
         "repeatable (default: none)",
     )
-    sim.add_argument(
+
+
+def _output_args(p: argparse.ArgumentParser, plots: bool = True) -> None:
+    p.add_argument(
         "--json",
         action="store_true",
         help="print the summary as one JSON object on stdout instead of a table (default: table)",
     )
-    sim.add_argument(
-        "--plots",
-        metavar="DIR",
-        help="also write the figures into DIR, created if missing (default: no figures)",
-    )
-    sim.add_argument(
+    if plots:
+        p.add_argument(
+            "--plots",
+            metavar="DIR",
+            help="also write the figures into DIR, created if missing (default: no figures)",
+        )
+    p.add_argument(
         "--trajectory",
         metavar="FILE.npz",
         help="also save the true states (t, robots, target) as a NumPy .npz file "
         "(default: not saved)",
     )
+
+
+def _run_args(p: argparse.ArgumentParser, connect: bool = True) -> None:
+    if connect:
+        p.add_argument(
+            "--connect",
+            metavar="ENDPOINT",
+            default="tcp/127.0.0.1:7447",
+            help="the router's endpoint (default: tcp/127.0.0.1:7447)",
+        )
+    p.add_argument(
+        "--run",
+        metavar="NAME",
+        default=None if not connect else "hunt",
+        help="run name: every key is under hunt/NAME/, so runs on one router stay apart "
+        + ("(default: hunt)" if connect else "(default: SCENARIO-PID-TIME)"),
+    )
+
+
+def _clock_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--clock",
+        choices=("lockstep", "realtime"),
+        default="lockstep",
+        help="lockstep: the world waits for every robot's command each tick (deterministic); "
+        "realtime: the world ticks on wall time and holds late commands (default: lockstep)",
+    )
+    p.add_argument(
+        "--deadline-s",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="lockstep: wall-clock wait for a robot's command before it counts as late "
+        "(default: 1.0)",
+    )
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="realtime: simulated seconds per wall second (default: 1.0)",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog=PROG,
+        description="Decentralized car-like multi-robot pursuit (follow, hunt, cover).",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    order = (
+        "Overrides apply in this order: the scenario file, each --set, then --robots, "
+        "--duration and --seed."
+    )
+    sim = sub.add_parser(
+        "sim",
+        help="run a scenario in one process (no network) and print its metrics",
+        description="Run SCENARIO in one process with no network and print a summary of its "
+        "metrics. " + order,
+    )
+    _scenario_args(sim)
+    _output_args(sim)
     sim.set_defaults(func=cmd_sim)
+
+    up = sub.add_parser(
+        "up",
+        help="run a scenario as separate processes over Zenoh (router, world, N agents)",
+        description="Start a router, the world and one agent process per robot on this machine, "
+        "wait for the run to end, print the same summary as `hunt sim` and end every process. "
+        + order,
+    )
+    _scenario_args(up)
+    _output_args(up)
+    _clock_args(up)
+    up.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        help="the router's endpoint (default: a free port on 127.0.0.1, printed on stderr)",
+    )
+    _run_args(up, connect=False)
+    up.set_defaults(func=cmd_up)
+
+    world = sub.add_parser(
+        "world",
+        help="the world process: physics, target, sensors, radio medium, clock, membership",
+        description="Run the world of SCENARIO: it waits for run.robots agents to join, "
+        "then ticks until run.duration_s. " + order,
+    )
+    _scenario_args(world)
+    _clock_args(world)
+    _run_args(world)
+    world.add_argument("--max-misses", type=int, default=3, metavar="N",
+                       help="lockstep: drop a robot after N missed deadlines in a row (default: 3)")
+    world.add_argument("--start-timeout-s", type=float, default=60.0, metavar="S",
+                       help="give up if the robots have not joined within S seconds (default: 60)")
+    world.set_defaults(func=cmd_world)
+
+    agent = sub.add_parser(
+        "agent",
+        help="one robot process: its EKFs and controller, joined to a running world",
+        description="Join the world of run NAME through the router and drive one robot until "
+        "the run ends. The robot sees only its own sense messages.",
+    )
+    agent.add_argument("--id", type=int, default=None, metavar="N",
+                       help="ask for robot id N (refused if in use; default: the world assigns one)")
+    _run_args(agent)
+    agent.add_argument("--join-timeout-s", type=float, default=30.0, metavar="S",
+                       help="give up if no world answers within S seconds (default: 30)")
+    agent.add_argument("--world-timeout-s", type=float, default=10.0, metavar="S",
+                       help="exit if the world is silent for S seconds during the run (default: 10)")
+    agent.set_defaults(func=cmd_agent)
+
+    router = sub.add_parser(
+        "router",
+        help="a zenoh router (a Python session in router mode; no zenohd needed)",
+        description="Run a zenoh router listening on ENDPOINT until SIGTERM or Ctrl-C.",
+    )
+    router.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:7447",
+                        help="endpoint to listen on (default: tcp/127.0.0.1:7447)")
+    router.set_defaults(func=cmd_router)
     return parser
 
 
@@ -163,21 +272,26 @@ def format_summary(summary: dict) -> str:
 # ------------------------------------------------------------------------------- commands
 
 
-def cmd_sim(args: argparse.Namespace) -> int:
-    scenario = load_scenario(
+def _load(args: argparse.Namespace):
+    return load_scenario(
         args.scenario, sets=args.sets, robots=args.robots, duration=args.duration, seed=args.seed
     )
-    from tools.metrics import summarize  # imported only once the scenario is valid
-    from tools.sim import run
 
-    start = time.perf_counter()
-    log = run(scenario, progress=sys.stderr.isatty())
-    wall_s = time.perf_counter() - start
+
+def _positive(name: str, value: float) -> None:
+    if not (value > 0 and math.isfinite(value)):
+        raise UsageError(f"{name} must be > 0, got {value}")
+
+
+def _finish(args: argparse.Namespace, scenario, log, wall_s: float, extra: dict | None = None) -> int:
+    """Summary, --trajectory, --plots and printing, shared by `sim` and `up`."""
+    from tools.metrics import summarize
 
     summary = dict(summarize(log))
     duration_s = scenario.run.duration_s
     summary["duration_s"] = duration_s
     summary["steps"] = len(log.t) - 1
+    summary.update(extra or {})
     summary["wall_s"] = wall_s
     summary["realtime_factor"] = duration_s / wall_s if wall_s > 0 else math.inf
     summary = order_summary(summary)
@@ -192,7 +306,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
             status = 1
-    if args.plots:
+    if getattr(args, "plots", None):
         from tools.plots import write_figures
 
         try:
@@ -210,6 +324,65 @@ def cmd_sim(args: argparse.Namespace) -> int:
     else:
         print(format_summary(summary))
     return status
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    scenario = _load(args)
+    from tools.sim import run  # imported only once the scenario is valid
+
+    start = time.perf_counter()
+    log = run(scenario, progress=sys.stderr.isatty())
+    wall_s = time.perf_counter() - start
+    return _finish(args, scenario, log, wall_s)
+
+
+def cmd_up(args: argparse.Namespace) -> int:
+    scenario = _load(args)
+    _positive("--deadline-s", args.deadline_s)
+    _positive("--rate", args.rate)
+    if args.listen is not None:
+        from tools.launcher import endpoint_address
+
+        try:
+            endpoint_address(args.listen)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+    from tools.launcher import up
+
+    status, log, extra = up(args, scenario)
+    if log is None:
+        return status or 1
+    wall_s = extra.pop("wall_s")
+    out = _finish(args, scenario, log, wall_s, extra)
+    return status or out
+
+
+def cmd_world(args: argparse.Namespace) -> int:
+    scenario = _load(args)
+    _positive("--deadline-s", args.deadline_s)
+    _positive("--rate", args.rate)
+    from world.node import main as world_main
+
+    return world_main(args, scenario)
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    if args.id is not None and args.id < 0:
+        raise UsageError(f"--id must be >= 0, got {args.id}")
+    from agent.node import main as agent_main
+
+    return agent_main(args)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from tools.launcher import endpoint_address
+    from tools.router import main as router_main
+
+    try:
+        endpoint_address(args.listen)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    return router_main(args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,0 +1,188 @@
+"""`hunt agent`: one robot as its own process. The thin shell around agent.brain.Brain.
+
+Life of an agent:
+  1. open a client session to the router, subscribe to the world's clock and liveliness;
+  2. ask the world to join (query hunt/<run>/world/join), retrying with a log line while no
+     world answers, giving up with a clear error after --join-timeout-s;
+  3. subscribe to its own sense topic, then declare the liveliness token hunt/<run>/alive/robot/<id>: the world adds the body at
+     its next tick and sends sense messages from then on;
+  4. for every sense message: Brain.step, publish actuate, radio and estimate;
+  5. exit 0 when the clock says "done"; exit 1 with a clear message if the world vanishes.
+It never subscribes to truth. Malformed messages are counted and dropped.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import sys
+import threading
+import time
+import uuid
+
+import zenoh
+
+from agent import protocol as P
+from agent.brain import Brain
+from agent.scenario import ScenarioError, scenario_from_dict
+from agent.transport import open_session
+
+EXIT_OK = 0
+EXIT_WORLD_LOST = 1
+EXIT_NO_WORLD = 3
+EXIT_REFUSED = 4
+
+_SENSE, _CLOCK, _WORLD_GONE, _STOP = "sense", "clock", "world_gone", "stop"
+
+
+def log(robot, text: str) -> None:
+    who = f"agent {robot}" if robot is not None and robot >= 0 else "agent"
+    print(f"[{who}] {text}", file=sys.stderr, flush=True)
+
+
+class AgentNode:
+    def __init__(self, connect: str, run: str, robot: int | None, join_timeout_s: float, world_timeout_s: float):
+        self.connect, self.run = connect, run
+        self.requested = -1 if robot is None else robot
+        self.robot = self.requested
+        self.join_timeout_s = join_timeout_s
+        self.world_timeout_s = world_timeout_s
+        self.inbox: queue.Queue = queue.Queue()
+        self.rejected = 0
+        self.seq = 0
+        self.last_k = -1
+        self.stop = threading.Event()
+
+    # zenoh callbacks run on zenoh's threads: they only enqueue
+    def _on_sense(self, sample) -> None:
+        self.inbox.put((_SENSE, str(sample.key_expr), sample.payload.to_bytes()))
+
+    def _on_clock(self, sample) -> None:
+        self.inbox.put((_CLOCK, "", sample.payload.to_bytes()))
+
+    def _on_world_alive(self, sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self.inbox.put((_WORLD_GONE, "", b""))
+
+    def join(self, session) -> P.JoinReply | None:
+        req = P.encode(P.JoinRequest(robot=self.requested, nonce=f"{os.getpid()}-{uuid.uuid4().hex[:8]}"))
+        deadline = time.monotonic() + self.join_timeout_s
+        announced = False
+        while not self.stop.is_set():
+            for reply in session.get(P.key_world(self.run, "join"), payload=req, timeout=1.0):
+                if reply.ok is None:
+                    continue
+                try:
+                    msg, _, _ = P.decode(reply.ok.payload.to_bytes(), P.JoinReply)
+                except P.ProtocolError as exc:
+                    log(self.robot, f"dropped a malformed join reply: {exc}")
+                    continue
+                return msg
+            if time.monotonic() > deadline:
+                return None
+            if not announced:
+                log(self.robot, f"waiting for the world of run '{self.run}' at {self.connect} (retrying) ...")
+                announced = True
+            time.sleep(0.5)
+        return None
+
+    def serve(self) -> int:
+        session = open_session("client", connect=[self.connect])
+        try:
+            return self._serve(session)
+        finally:
+            session.close()
+
+    def _serve(self, session) -> int:
+        run = self.run
+        subs = [
+            session.declare_subscriber(P.key_world(run, "clock"), self._on_clock),
+            session.liveliness().declare_subscriber(P.key_world(run, "alive"), self._on_world_alive),
+        ]
+        reply = self.join(session)
+        if reply is None:
+            if self.stop.is_set():
+                return EXIT_OK
+            log(self.robot, f"error: no world answered on {P.key_world(run, 'join')} within "
+                f"{self.join_timeout_s:g} s (is `hunt world --run {run}` running and connected to {self.connect}?)")
+            return EXIT_NO_WORLD
+        if not reply.accepted:
+            log(self.robot, f"error: the world refused to let us join: {reply.reason}")
+            return EXIT_REFUSED
+        self.robot = reply.robot
+        try:
+            sc = scenario_from_dict(reply.scenario)
+        except ScenarioError as exc:
+            log(self.robot, f"error: the world sent a scenario this build cannot read: {exc}")
+            return EXIT_REFUSED
+        brain = Brain(sc, self.robot)
+        pub_act = session.declare_publisher(P.key_robot(run, self.robot, "actuate"))
+        pub_radio = session.declare_publisher(P.key_robot(run, self.robot, "radio"))
+        pub_est = session.declare_publisher(P.key_robot(run, self.robot, "estimate"))
+        my_key = P.key_robot(run, self.robot, "sense")
+        # subscribe before the token: the world sends the first sense only after seeing it
+        subs.append(session.declare_subscriber(my_key, self._on_sense))
+        token = session.liveliness().declare_token(P.key_alive(run, self.robot))
+        log(self.robot, f"joined run '{run}' as robot {self.robot} ({reply.clock} clock)")
+        last_msg = time.monotonic()
+        status = EXIT_OK
+        try:
+            while not self.stop.is_set():
+                try:
+                    kind, key, data = self.inbox.get(timeout=0.5)
+                except queue.Empty:
+                    if time.monotonic() - last_msg > self.world_timeout_s:
+                        log(self.robot, f"error: nothing from the world for {self.world_timeout_s:g} s; exiting")
+                        status = EXIT_WORLD_LOST
+                        break
+                    continue
+                if kind == _SENSE:
+                    last_msg = time.monotonic()
+                    try:
+                        sense, _, _ = P.decode(data, P.Sense)
+                    except P.ProtocolError:
+                        self.rejected += 1
+                        continue
+                    if sense.robot != self.robot or sense.k <= self.last_k:
+                        self.rejected += 1
+                        continue
+                    self.last_k = sense.k
+                    act, radio, est = brain.step(sense)
+                    now = time.time_ns()
+                    self.seq += 1
+                    pub_act.put(P.encode(act, self.seq, now))
+                    pub_radio.put(P.encode(radio, self.seq, now))
+                    pub_est.put(P.encode(est, self.seq, now))
+                elif kind == _CLOCK:
+                    last_msg = time.monotonic()
+                    try:
+                        clock, _, _ = P.decode(data, P.Clock)
+                    except P.ProtocolError:
+                        self.rejected += 1
+                        continue
+                    if clock.state == "done":
+                        log(self.robot, f"run '{run}' is done at t = {clock.t_s:g} s")
+                        break
+                elif kind == _WORLD_GONE:
+                    log(self.robot, "error: the world left the run (its liveliness token vanished); exiting")
+                    status = EXIT_WORLD_LOST
+                    break
+        finally:
+            token.undeclare()
+            for s in subs:
+                s.undeclare()
+            if self.rejected:
+                log(self.robot, f"rejected {self.rejected} malformed or out-of-order messages")
+        return status
+
+
+def main(args) -> int:
+    node = AgentNode(args.connect, args.run, args.id, args.join_timeout_s, args.world_timeout_s)
+
+    def _stop(signum, frame):
+        node.stop.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    return node.serve()

@@ -1,0 +1,332 @@
+"""`hunt world SCENARIO`: the world process. Thin shell around world.core.World.
+
+It owns the clock, membership and truth:
+  * join queryable hunt/<run>/world/join: assigns ids (lowest free if none asked), refuses an
+    id in use, replies with the scenario; the body is added at the first tick after the
+    robot's liveliness token hunt/<run>/alive/robot/<id> appears;
+  * a token that vanishes (process exited or killed) removes the body at the next tick;
+  * lockstep clock: publish sense_k, wait for actuate_k and radio_k of every live robot or
+    the wall-clock deadline; a robot that misses `max_misses` deadlines in a row is dropped;
+  * realtime clock: tick every dt / rate wall seconds; a command that is not there when the
+    tick ends is held (zero-order hold) and counted late;
+  * truth of every tick on hunt/<run>/world/truth (recorder and launcher only).
+Malformed or foreign messages are counted as rejected and dropped. Non-finite torques never
+reach the physics (protocol.decode refuses them; World.step holds the last command).
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import signal
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from agent import protocol as P
+from agent.params import Scenario
+from agent.scenario import scenario_to_dict
+from agent.transport import open_session
+from world.core import World
+
+EXIT_OK = 0
+EXIT_NO_ROBOTS = 3
+EXIT_STOPPED = 130
+
+
+def log(text: str) -> None:
+    print(f"[world] {text}", file=sys.stderr, flush=True)
+
+
+class Membership:
+    """Thread-safe join/leave bookkeeping shared by zenoh callbacks and the tick loop."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.assigned: set[int] = set()  # ids handed out by join and not yet gone
+        self.tokens: set[int] = set()  # ids whose liveliness token is up
+        self.gone: set[int] = set()  # tokens that vanished since the last tick
+        self.dropped: set[int] = set()  # dropped for missed deadlines: ignored until they re-join
+
+    def assign(self, requested: int) -> tuple[int | None, str]:
+        with self.lock:
+            if requested >= 0:
+                if requested in self.dropped:  # a dropped robot asking to come back
+                    self.dropped.discard(requested)
+                    self.assigned.add(requested)
+                    return requested, ""
+                if requested in self.assigned:
+                    return None, f"robot id {requested} is already in use"
+                self.assigned.add(requested)
+                return requested, ""
+            rid = 0
+            while rid in self.assigned:
+                rid += 1
+            self.assigned.add(rid)
+            return rid, ""
+
+    def token(self, robot: int, alive: bool) -> None:
+        with self.lock:
+            if alive:
+                self.tokens.add(robot)
+                self.gone.discard(robot)
+            else:
+                self.tokens.discard(robot)
+                self.gone.add(robot)
+                self.assigned.discard(robot)
+                self.dropped.discard(robot)
+
+    def drop(self, robot: int) -> None:
+        with self.lock:
+            self.assigned.discard(robot)
+            if robot in self.tokens:
+                self.dropped.add(robot)
+
+    def snapshot(self) -> tuple[set[int], set[int]]:
+        """(live tokens that may have a body, tokens gone since the last call)."""
+        with self.lock:
+            gone, self.gone = self.gone, set()
+            return self.tokens - self.dropped, gone
+
+
+class WorldNode:
+    def __init__(self, sc: Scenario, connect: str, run: str, clock: str, deadline_s: float,
+                 max_misses: int, start_timeout_s: float, rate: float):
+        self.sc, self.connect, self.run, self.clock = sc, connect, run, clock
+        self.deadline_s, self.max_misses = deadline_s, max_misses
+        self.start_timeout_s, self.rate = start_timeout_s, rate
+        self.world = World(sc)
+        self.members = Membership()
+        self.inbox: queue.Queue = queue.Queue()
+        self.stop = threading.Event()
+        self.rejected = 0
+        self.late = 0
+        self.misses: dict[int, int] = {}
+        self.events: list[tuple[float, int, str]] = []
+        self.to_drop: set[int] = set()
+        self.latency_s: list[float] = []
+        self.seq = 0
+        self.scenario_dict = scenario_to_dict(sc)
+
+    # ------------------------------------------------------------ callbacks (zenoh threads)
+    def _on_join(self, query) -> None:
+        try:
+            req, _, _ = P.decode(query.payload.to_bytes() if query.payload is not None else b"", P.JoinRequest)
+        except P.ProtocolError as exc:
+            self.rejected += 1
+            query.reply_err(f"malformed join request: {exc}".encode())
+            return
+        rid, reason = self.members.assign(req.robot)
+        reply = P.JoinReply(
+            accepted=rid is not None,
+            robot=-1 if rid is None else rid,
+            reason=reason,
+            scenario=self.scenario_dict,
+            clock=self.clock,
+        ) if rid is not None else P.JoinReply(False, 0, reason, {}, self.clock)
+        query.reply(P.key_world(self.run, "join"), P.encode(reply))
+        if rid is not None:
+            log(f"join request {req.nonce}: assigned robot {rid}")
+        else:
+            log(f"join request {req.nonce} refused: {reason}")
+
+    def _on_alive(self, sample) -> None:
+        rid = P.robot_from_key(str(sample.key_expr))
+        if rid is None:
+            return
+        self.members.token(rid, sample.kind == zenoh.SampleKind.PUT)
+
+    def _on_robot_msg(self, sample) -> None:
+        self.inbox.put((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+
+    # ------------------------------------------------------------ tick loop
+    def _membership_at_tick(self) -> list[tuple[float, int, str]]:
+        tokens, gone = self.members.snapshot()
+        t = self.world.t
+        out = []
+        for rid in sorted(self.to_drop):
+            if rid in self.world.robots:
+                out.append(self._drop(rid, f"missed {self.max_misses} deadlines in a row"))
+                tokens.discard(rid)
+        self.to_drop = set()
+        for rid in sorted(gone):
+            if rid in self.world.robots:
+                self.world.remove_robot(rid)
+                self.misses.pop(rid, None)
+                out.append((t, rid, "leave"))
+        for rid in sorted(tokens):
+            if rid not in self.world.robots:
+                self.world.add_robot(rid)
+                self.misses[rid] = 0
+                out.append((t, rid, "join"))
+        return out
+
+    def _drop(self, rid: int, why: str) -> tuple[float, int, str]:
+        log(f"dropping robot {rid}: {why}")
+        self.world.remove_robot(rid)
+        self.misses.pop(rid, None)
+        self.members.drop(rid)
+        return (self.world.t, rid, "leave")
+
+    def _collect(self, k: int, live: list[int], until: float, wait_all: bool, sent_at: float):
+        """Actuate and radio of tick k from the live robots, until all arrived (lockstep) or
+        the wall-clock time `until`."""
+        commands: dict[int, tuple[float, float]] = {}
+        radios: dict[int, P.Radio] = {}
+        need = set(live)
+        while True:
+            if wait_all and need.issubset(commands) and need.issubset(radios):
+                break
+            timeout = until - time.monotonic()
+            if timeout <= 0:
+                break
+            try:
+                t_rx, key, data = self.inbox.get(timeout=timeout)
+            except queue.Empty:
+                break
+            rid = P.robot_from_key(key)
+            topic = key.rsplit("/", 1)[-1]
+            try:
+                msg, _, _ = P.decode(data, P.Actuate if topic == "actuate" else P.Radio)
+            except P.ProtocolError:
+                self.rejected += 1
+                continue
+            if rid is None or msg.robot != rid or rid not in need:
+                self.rejected += 1  # impersonation, unknown robot, or not live
+                continue
+            if msg.k != k:
+                if msg.k < k:
+                    self.late += 1  # arrived after its tick was integrated
+                else:
+                    self.rejected += 1
+                continue
+            if topic == "actuate":
+                commands[rid] = msg.u
+                self.latency_s.append(t_rx - sent_at)
+            else:
+                radios[rid] = msg
+        return commands, radios
+
+    def serve(self) -> int:
+        session = open_session("client", connect=[self.connect])
+        try:
+            return self._serve(session)
+        finally:
+            session.close()
+
+    def _serve(self, session) -> int:
+        run, sc, w = self.run, self.sc, self.world
+        token = session.liveliness().declare_token(P.key_world(run, "alive"))
+        decl = [
+            session.declare_queryable(P.key_world(run, "join"), self._on_join),
+            session.liveliness().declare_subscriber(P.key_alive(run, "*"), self._on_alive, history=True),
+            session.declare_subscriber(P.key_robot(run, "*", "actuate"), self._on_robot_msg),
+            session.declare_subscriber(P.key_robot(run, "*", "radio"), self._on_robot_msg),
+        ]
+        pub_clock = session.declare_publisher(P.key_world(run, "clock"))
+        pub_truth = session.declare_publisher(P.key_world(run, "truth"))
+        sense_pubs: dict[int, zenoh.Publisher] = {}
+        try:
+            n0 = sc.run.robots
+            log(f"run '{run}': waiting for {n0} robot(s) to join ({self.clock} clock)")
+            t_end = time.monotonic() + self.start_timeout_s
+            while True:
+                tokens, _ = self.members.snapshot()
+                if len(tokens) >= n0:
+                    break
+                if self.stop.is_set():
+                    return EXIT_STOPPED
+                if time.monotonic() > t_end:
+                    log(f"error: only {len(tokens)} of {n0} robots joined within {self.start_timeout_s:g} s")
+                    return EXIT_NO_ROBOTS
+                pub_clock.put(P.encode(P.Clock(0, 0.0, "waiting", tuple(sorted(tokens)))))
+                time.sleep(0.05)
+            steps = sc.run.steps
+            dt = sc.run.dt_s
+            period = dt / self.rate if self.clock == "realtime" else None
+            t0_wall = time.monotonic()
+            log(f"run '{run}': starting, {steps} ticks of {dt:g} s")
+            for k in range(steps + 1):
+                if self.stop.is_set():
+                    log("stopped by signal")
+                    return EXIT_STOPPED
+                events = self._membership_at_tick()
+                live = w.ids()
+                for rid in live:
+                    if rid not in sense_pubs:
+                        sense_pubs[rid] = session.declare_publisher(P.key_robot(run, rid, "sense"))
+                senses = w.sense()
+                sent_at = time.monotonic()
+                now_ns = time.time_ns()
+                self.seq += 1
+                for rid in live:
+                    sense_pubs[rid].put(P.encode(senses[rid], self.seq, now_ns))
+                pub_clock.put(P.encode(P.Clock(k, w.t, "running", tuple(live)), self.seq, now_ns))
+                if self.clock == "lockstep":
+                    until = sent_at + self.deadline_s
+                else:
+                    until = t0_wall + (k + 1) * period
+                commands, radios = self._collect(k, live, until, self.clock == "lockstep", sent_at)
+                for rid in live:
+                    if rid in commands:
+                        self.misses[rid] = 0
+                    else:
+                        self.late += self.clock == "lockstep"
+                        self.misses[rid] = self.misses.get(rid, 0) + 1
+                force = w.true_force()
+                states = {rid: w.robots[rid].copy() for rid in live}
+                target = w.target.copy()
+                if k < steps:
+                    w.radio([radios[r] for r in sorted(radios)])
+                    w.step(commands)
+                    taus = {rid: tuple(float(x) for x in w.tau[rid]) for rid in live}
+                else:
+                    taus = {rid: (math.nan, math.nan) for rid in live}
+                truth = P.Truth(
+                    k=k,
+                    t_s=k * dt,
+                    robots=tuple(live),
+                    states=tuple(tuple(float(x) for x in states[r]) for r in live),
+                    u=tuple(tuple(float(x) for x in w.u_prev[r]) for r in live) if k < steps
+                    else tuple(commands.get(r, (0.0, 0.0)) for r in live),
+                    tau=tuple(taus[r] for r in live),
+                    target=tuple(float(x) for x in target),
+                    force=(float(force[0]), float(force[1])),
+                    events=tuple(events),
+                )
+                pub_truth.put(P.encode(truth, self.seq, now_ns))
+                if self.clock == "lockstep":
+                    self.to_drop = {r for r in live if self.misses.get(r, 0) >= self.max_misses}
+                self.events.extend(events)
+            wall = time.monotonic() - t0_wall
+            lat = np.array(self.latency_s) if self.latency_s else np.array([math.nan])
+            p50, p99 = (float(np.nanpercentile(lat, q)) * 1e3 for q in (50, 99))
+            stats = P.Stats(self.rejected, self.late, w.rejected_commands, p50, p99)
+            session.put(P.key_world(run, "stats"), P.encode(stats))
+            pub_clock.put(P.encode(P.Clock(steps, steps * dt, "done", tuple(w.ids()))))
+            log(
+                f"run '{run}' done: {steps} ticks in {wall:.2f} s wall ({steps * dt / wall:.1f}x real time), "
+                f"rejected {self.rejected}, late {self.late}, rejected commands {w.rejected_commands}, "
+                f"latency p50 {p50:.2f} ms p99 {p99:.2f} ms"
+            )
+            time.sleep(0.2)  # let the last truth and clock messages leave
+            return EXIT_OK
+        finally:
+            for d in decl:
+                d.undeclare()
+            token.undeclare()
+
+
+def main(args, sc: Scenario) -> int:
+    node = WorldNode(sc, args.connect, args.run, args.clock, args.deadline_s, args.max_misses,
+                     args.start_timeout_s, args.rate)
+
+    def _stop(signum, frame):
+        node.stop.set()
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    return node.serve()
