@@ -13,6 +13,7 @@ It never subscribes to truth. Malformed messages are counted and dropped.
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import signal
@@ -169,6 +170,9 @@ class AgentNode:
                     status = EXIT_WORLD_LOST
                     break
         finally:
+            # final counts on hunt/<run>/robot/<id>/stats (tests and the recorder read them)
+            stats = P.Stats(self.rejected, 0, brain.nonfinite_commands, math.nan, math.nan)
+            session.put(P.key_robot(run, self.robot, "stats"), P.encode(stats, self.seq + 1, time.time_ns()))
             token.undeclare()
             for s in subs:
                 s.undeclare()
