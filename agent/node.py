@@ -89,7 +89,11 @@ class AgentNode:
         return None
 
     def serve(self) -> int:
-        session = open_session("client", connect=[self.connect])
+        try:
+            session = open_session("client", connect=[self.connect])
+        except zenoh.ZError as exc:
+            log(self.robot, f"error: cannot reach the router at {self.connect}: {exc}")
+            return EXIT_NO_WORLD
         try:
             return self._serve(session)
         finally:
@@ -118,9 +122,10 @@ class AgentNode:
             log(self.robot, f"error: the world sent a scenario this build cannot read: {exc}")
             return EXIT_REFUSED
         brain = Brain(sc, self.robot)
-        pub_act = session.declare_publisher(P.key_robot(run, self.robot, "actuate"))
-        pub_radio = session.declare_publisher(P.key_robot(run, self.robot, "radio"))
-        pub_est = session.declare_publisher(P.key_robot(run, self.robot, "estimate"))
+        block = zenoh.CongestionControl.BLOCK  # a lost command would stall or skew the run
+        pub_act = session.declare_publisher(P.key_robot(run, self.robot, "actuate"), congestion_control=block)
+        pub_radio = session.declare_publisher(P.key_robot(run, self.robot, "radio"), congestion_control=block)
+        pub_est = session.declare_publisher(P.key_robot(run, self.robot, "estimate"), congestion_control=block)
         my_key = P.key_robot(run, self.robot, "sense")
         # subscribe before the token: the world sends the first sense only after seeing it
         subs.append(session.declare_subscriber(my_key, self._on_sense))

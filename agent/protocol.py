@@ -176,9 +176,16 @@ _RANGES = {
     "robot": (0, MAX_ROBOT_ID),
     "k": (0, 2**62),
     "n_alive": (0, MAX_ROBOT_ID),
+    "t_s": (0.0, 1e9),
 }
 MESSAGE_TYPES = {
     c.__name__: c for c in (Sense, Actuate, Radio, Estimate, Clock, Truth, Stats, JoinRequest, JoinReply)
+}
+
+
+ENVELOPE = ("schema", "version", "seq", "stamp_ns")
+_FIELDS = {
+    name: set(ENVELOPE) | {f.name for f in dataclasses.fields(cls)} for name, cls in MESSAGE_TYPES.items()
 }
 
 
@@ -224,6 +231,9 @@ def _float(v, path, nan_ok=False) -> float:
         raise _fail(path, "expected a finite number", v)
     if nan_ok and math.isinf(f):
         raise _fail(path, "expected a finite number or NaN", v)
+    lo_hi = _RANGES.get(path)
+    if lo_hi is not None and not (lo_hi[0] <= f <= lo_hi[1]):
+        raise _fail(path, f"out of range [{lo_hi[0]}, {lo_hi[1]}]", v)
     return f
 
 
@@ -393,7 +403,7 @@ def decode(data: bytes, expect: type | None = None) -> tuple[Any, int, int]:
     if expect is not None and name != expect.__name__:
         raise _fail("schema", f"expected {schema_name(expect)}", schema)
     version = d.get("version")
-    if version != SCHEMA_VERSION:
+    if type(version) is not int or version != SCHEMA_VERSION:
         raise _fail("version", f"unsupported schema version (this build speaks {SCHEMA_VERSION})", version)
     seq = d.get("seq", 0)
     stamp = d.get("stamp_ns", 0)
@@ -401,6 +411,10 @@ def decode(data: bytes, expect: type | None = None) -> tuple[Any, int, int]:
         raise _fail("seq", "expected a non-negative integer", seq)
     if isinstance(stamp, bool) or not isinstance(stamp, int):
         raise _fail("stamp_ns", "expected an integer", stamp)
+    known = _FIELDS[name]
+    extra = [key for key in d if key not in known]
+    if extra:
+        raise _fail(str(extra[0]), f"unknown field of {schema}", d[extra[0]])
     try:
         msg = _decode_fields(name, d)
     except ProtocolError:

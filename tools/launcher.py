@@ -33,11 +33,24 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
+PARENT_ENV = "HUNT_PARENT_PID"
+
+
+def die_with_parent() -> None:
+    """In a child of `hunt up` (HUNT_PARENT_PID set): get SIGTERM when the launcher dies.
+
+    Called at the child's start (tools/__main__.py), not between fork and exec, so the
+    launcher can spawn with posix_spawn while its zenoh threads run.
+    """
+    parent = os.environ.get(PARENT_ENV)
+    if not parent:
+        return
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
+    except (OSError, AttributeError):
+        return
+    if str(os.getppid()) != parent:  # the launcher died before we armed the signal
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def endpoint_address(endpoint: str) -> tuple[str, int]:
@@ -75,7 +88,7 @@ class Children:
             stdin=subprocess.DEVNULL,
             stdout=sys.stderr.fileno(),
             stderr=sys.stderr.fileno(),
-            preexec_fn=_die_with_parent,
+            env={**os.environ, PARENT_ENV: str(os.getpid())},
         )
         self.procs.append((name, p))
         return p

@@ -34,6 +34,7 @@ from world.core import World
 
 EXIT_OK = 0
 EXIT_NO_ROBOTS = 3
+EXIT_NO_ROUTER = 4
 EXIT_STOPPED = 130
 
 
@@ -85,6 +86,10 @@ class Membership:
             if robot in self.tokens:
                 self.dropped.add(robot)
 
+    def any_alive(self, robots: set[int]) -> bool:
+        with self.lock:
+            return bool(robots & self.tokens)
+
     def snapshot(self) -> tuple[set[int], set[int]]:
         """(live tokens that may have a body, tokens gone since the last call)."""
         with self.lock:
@@ -102,7 +107,8 @@ class WorldNode:
         self.members = Membership()
         self.inbox: queue.Queue = queue.Queue()
         self.stop = threading.Event()
-        self.rejected = 0
+        self._rejected = 0
+        self._count_lock = threading.Lock()
         self.late = 0
         self.misses: dict[int, int] = {}
         self.events: list[tuple[float, int, str]] = []
@@ -111,12 +117,20 @@ class WorldNode:
         self.seq = 0
         self.scenario_dict = scenario_to_dict(sc)
 
+    def reject(self) -> None:
+        with self._count_lock:  # callbacks and the tick loop both count
+            self._rejected += 1
+
+    @property
+    def rejected(self) -> int:
+        return self._rejected
+
     # ------------------------------------------------------------ callbacks (zenoh threads)
     def _on_join(self, query) -> None:
         try:
             req, _, _ = P.decode(query.payload.to_bytes() if query.payload is not None else b"", P.JoinRequest)
         except P.ProtocolError as exc:
-            self.rejected += 1
+            self.reject()
             query.reply_err(f"malformed join request: {exc}".encode())
             return
         rid, reason = self.members.assign(req.robot)
@@ -178,30 +192,34 @@ class WorldNode:
         radios: dict[int, P.Radio] = {}
         need = set(live)
         while True:
-            if wait_all and need.issubset(commands) and need.issubset(radios):
-                break
+            if wait_all:
+                waiting = need - (set(commands) & set(radios))
+                if waiting and not self.members.any_alive(waiting):
+                    break  # the robots still missing are gone (token vanished): don't wait
+                if not waiting:
+                    break
             timeout = until - time.monotonic()
             if timeout <= 0:
                 break
             try:
-                t_rx, key, data = self.inbox.get(timeout=timeout)
+                t_rx, key, data = self.inbox.get(timeout=min(timeout, 0.02))
             except queue.Empty:
-                break
+                continue
             rid = P.robot_from_key(key)
             topic = key.rsplit("/", 1)[-1]
             try:
                 msg, _, _ = P.decode(data, P.Actuate if topic == "actuate" else P.Radio)
             except P.ProtocolError:
-                self.rejected += 1
+                self.reject()
                 continue
             if rid is None or msg.robot != rid or rid not in need:
-                self.rejected += 1  # impersonation, unknown robot, or not live
+                self.reject()  # impersonation, unknown robot, or not live
                 continue
             if msg.k != k:
                 if msg.k < k:
                     self.late += 1  # arrived after its tick was integrated
                 else:
-                    self.rejected += 1
+                    self.reject()
                 continue
             if topic == "actuate":
                 commands[rid] = msg.u
@@ -211,7 +229,11 @@ class WorldNode:
         return commands, radios
 
     def serve(self) -> int:
-        session = open_session("client", connect=[self.connect])
+        try:
+            session = open_session("client", connect=[self.connect])
+        except zenoh.ZError as exc:
+            log(f"error: cannot reach the router at {self.connect}: {exc}")
+            return EXIT_NO_ROUTER
         try:
             return self._serve(session)
         finally:
@@ -226,8 +248,9 @@ class WorldNode:
             session.declare_subscriber(P.key_robot(run, "*", "actuate"), self._on_robot_msg),
             session.declare_subscriber(P.key_robot(run, "*", "radio"), self._on_robot_msg),
         ]
-        pub_clock = session.declare_publisher(P.key_world(run, "clock"))
-        pub_truth = session.declare_publisher(P.key_world(run, "truth"))
+        block = zenoh.CongestionControl.BLOCK  # never drop a tick's messages silently
+        pub_clock = session.declare_publisher(P.key_world(run, "clock"), congestion_control=block)
+        pub_truth = session.declare_publisher(P.key_world(run, "truth"), congestion_control=block)
         sense_pubs: dict[int, zenoh.Publisher] = {}
         try:
             n0 = sc.run.robots
@@ -254,10 +277,15 @@ class WorldNode:
                     log("stopped by signal")
                     return EXIT_STOPPED
                 events = self._membership_at_tick()
+                for _, rid, kind in events:
+                    if kind == "leave" and rid in sense_pubs:
+                        sense_pubs.pop(rid).undeclare()
                 live = w.ids()
                 for rid in live:
                     if rid not in sense_pubs:
-                        sense_pubs[rid] = session.declare_publisher(P.key_robot(run, rid, "sense"))
+                        sense_pubs[rid] = session.declare_publisher(
+                            P.key_robot(run, rid, "sense"), congestion_control=block
+                        )
                 senses = w.sense()
                 sent_at = time.monotonic()
                 now_ns = time.time_ns()
