@@ -176,7 +176,7 @@ class AgentNode:
                     break
         finally:
             # final counts on hunt/<run>/robot/<id>/stats (tests and the recorder read them)
-            stats = P.Stats(self.rejected, 0, brain.nonfinite_commands, math.nan, math.nan)
+            stats = P.Stats(self.rejected, 0, brain.nonfinite_commands, math.nan, math.nan, math.nan, self.last_k + 1)
             session.put(P.key_robot(run, self.robot, "stats"), P.encode(stats, self.seq + 1, time.time_ns()))
             token.undeclare()
             for s in subs:

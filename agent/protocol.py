@@ -152,6 +152,8 @@ class Stats:
     rejected_commands: int  # non-finite torques refused before the physics
     latency_p50_ms: float  # sense sent -> actuate received (NaN if none)
     latency_p99_ms: float
+    wall_s: float  # wall time of the tick loop (NaN for an agent)
+    ticks: int  # ticks run
 
 
 @dataclass(frozen=True)
@@ -170,7 +172,11 @@ class JoinReply:
 
 
 # per message type: fields whose floats may be NaN (all others must be finite)
-_NAN_OK = {"Estimate": {"target", "force", "rel_pos"}, "Truth": {"tau"}, "Stats": {"latency_p50_ms", "latency_p99_ms"}}
+_NAN_OK = {
+    "Estimate": {"target", "force", "rel_pos"},
+    "Truth": {"tau"},
+    "Stats": {"latency_p50_ms", "latency_p99_ms", "wall_s"},
+}
 # (field, minimum, maximum) range checks
 _RANGES = {
     "robot": (0, MAX_ROBOT_ID),
@@ -357,6 +363,8 @@ def _decode_fields(name: str, d: dict):
             rejected_commands=_int(g("rejected_commands"), "rejected_commands"),
             latency_p50_ms=_float(g("latency_p50_ms"), "latency_p50_ms", True),
             latency_p99_ms=_float(g("latency_p99_ms"), "latency_p99_ms", True),
+            wall_s=_float(g("wall_s"), "wall_s", True),
+            ticks=_int(g("ticks"), "ticks"),
         )
     if name == "JoinRequest":
         robot = g("robot")

@@ -21,7 +21,7 @@ from tools.scenario_files import BUILTINS, load_scenario
 PROG = "hunt"
 # summary keys printed first and last; everything else keeps summarize()'s order in between
 FIRST_KEYS = ("scenario", "robots", "seed", "duration_s", "steps", "clock", "window_s")
-LAST_KEYS = ("wall_s", "realtime_factor")
+LAST_KEYS = ("startup_s", "wall_s", "realtime_factor")
 
 
 class UsageError(Exception):

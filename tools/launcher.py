@@ -118,6 +118,7 @@ class Collector:
         self.estimates: dict[tuple[int, int], P.Estimate] = {}
         self.done = threading.Event()
         self.stats: dict = {}
+        self.world_wall_s: float | None = None
         self.rejected = 0
 
     def on_truth(self, sample) -> None:
@@ -146,6 +147,7 @@ class Collector:
             return
         self.stats = {"rejected": msg.rejected, "late": msg.late,
                       "latency_ms": {"p50": msg.latency_p50_ms, "p99": msg.latency_p99_ms}}
+        self.world_wall_s = msg.wall_s
 
     def on_clock(self, sample) -> None:
         try:
@@ -297,7 +299,13 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
                   file=sys.stderr)
             status = 1
         log = collector.build(sc, args.clock) if collector.truth else None
-        extra = {"wall_s": wall, "messages": collector.stats or {"rejected": None, "late": None}}
+        # wall_s: the world's tick loop (what real-time factor means); startup_s: the rest
+        tick_wall = collector.world_wall_s if collector.world_wall_s is not None else wall
+        extra = {
+            "wall_s": tick_wall,
+            "startup_s": max(0.0, wall - tick_wall),
+            "messages": collector.stats or {"rejected": None, "late": None},
+        }
         return status, log, extra
     except Interrupted:
         print(f"hunt: interrupted (signal {got_signal[-1]}); ending every process", file=sys.stderr)

@@ -332,7 +332,7 @@ class WorldNode:
             wall = time.monotonic() - t0_wall
             lat = np.array(self.latency_s) if self.latency_s else np.array([math.nan])
             p50, p99 = (float(np.nanpercentile(lat, q)) * 1e3 for q in (50, 99))
-            stats = P.Stats(self.rejected, self.late, w.rejected_commands, p50, p99)
+            stats = P.Stats(self.rejected, self.late, w.rejected_commands, p50, p99, wall, steps + 1)
             session.put(P.key_world(run, "stats"), P.encode(stats))
             pub_clock.put(P.encode(P.Clock(steps, steps * dt, "done", tuple(w.ids()))))
             log(
