@@ -37,9 +37,19 @@ EXIT_REFUSED = 4
 _SENSE, _CLOCK, _WORLD_GONE, _STOP = "sense", "clock", "world_gone", "stop"
 
 
+_LOG_SINK: list = []  # (session, run) once the session is open: log lines also go to zenoh
+
+
 def log(robot, text: str) -> None:
     who = f"agent {robot}" if robot is not None and robot >= 0 else "agent"
     print(f"[{who}] {text}", file=sys.stderr, flush=True)
+    if _LOG_SINK:
+        session, run = _LOG_SINK[0]
+        level = "error" if text.startswith("error") else "info"
+        try:
+            session.put(P.key_log(run, who.replace(" ", "-")), P.encode(P.LogLine(level, who, text[:4096]), 0, time.time_ns()))
+        except zenoh.ZError:
+            pass
 
 
 class AgentNode:
@@ -97,10 +107,12 @@ class AgentNode:
         try:
             return self._serve(session)
         finally:
+            _LOG_SINK.clear()
             session.close()
 
     def _serve(self, session) -> int:
         run = self.run
+        _LOG_SINK[:] = [(session, run)]
         subs = [
             session.declare_subscriber(P.key_world(run, "clock"), self._on_clock),
             session.liveliness().declare_subscriber(P.key_world(run, "alive"), self._on_world_alive),

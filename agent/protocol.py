@@ -157,6 +157,15 @@ class Stats:
 
 
 @dataclass(frozen=True)
+class LogLine:
+    """A process's log line, also published on hunt/<run>/log/<source> (recorder: foxglove.Log)."""
+
+    level: str  # "info" | "warning" | "error"
+    source: str  # "world", "agent 3", "launcher", ...
+    text: str
+
+
+@dataclass(frozen=True)
 class JoinRequest:
     robot: int  # requested id, -1 = assign one
     nonce: str  # identifies the asking process in the world's log
@@ -185,7 +194,8 @@ _RANGES = {
     "t_s": (0.0, 1e9),
 }
 MESSAGE_TYPES = {
-    c.__name__: c for c in (Sense, Actuate, Radio, Estimate, Clock, Truth, Stats, JoinRequest, JoinReply)
+    c.__name__: c
+    for c in (Sense, Actuate, Radio, Estimate, Clock, Truth, Stats, LogLine, JoinRequest, JoinReply)
 }
 
 
@@ -365,6 +375,12 @@ def _decode_fields(name: str, d: dict):
             latency_p99_ms=_float(g("latency_p99_ms"), "latency_p99_ms", True),
             wall_s=_float(g("wall_s"), "wall_s", True),
             ticks=_int(g("ticks"), "ticks"),
+        )
+    if name == "LogLine":
+        return LogLine(
+            level=_str(g("level"), "level", ("info", "warning", "error")),
+            source=_str(g("source"), "source", max_len=64),
+            text=_str(g("text"), "text", max_len=4096),
         )
     if name == "JoinRequest":
         robot = g("robot")

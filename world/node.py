@@ -38,8 +38,18 @@ EXIT_NO_ROUTER = 4
 EXIT_STOPPED = 130
 
 
+_LOG_SINK: list = []  # (session, run) once the session is open: log lines also go to zenoh
+
+
 def log(text: str) -> None:
     print(f"[world] {text}", file=sys.stderr, flush=True)
+    if _LOG_SINK:
+        session, run = _LOG_SINK[0]
+        level = "error" if text.startswith("error") else "info"
+        try:
+            session.put(P.key_log(run, "world"), P.encode(P.LogLine(level, "world", text[:4096]), 0, time.time_ns()))
+        except zenoh.ZError:
+            pass
 
 
 class Membership:
@@ -237,10 +247,12 @@ class WorldNode:
         try:
             return self._serve(session)
         finally:
+            _LOG_SINK.clear()
             session.close()
 
     def _serve(self, session) -> int:
         run, sc, w = self.run, self.sc, self.world
+        _LOG_SINK[:] = [(session, run)]
         token = session.liveliness().declare_token(P.key_world(run, "alive"))
         decl = [
             session.declare_queryable(P.key_world(run, "join"), self._on_join),
