@@ -12,7 +12,7 @@ import math
 import numpy as np
 
 from agent import control, model
-from agent.estimate import TargetFilter, TeammateBank, escape_force_estimate, target_z
+from agent.estimate import TargetFilter, TeammateBank, _escape_force_xy, _target_z_list
 from agent.params import Scenario
 from agent.protocol import Actuate, Estimate, Radio, Sense
 
@@ -30,54 +30,74 @@ class Brain:
         self.q_d_d: tuple[float, float] | None = None  # for desired_velocity = "integrated"
         self.nonfinite_commands = 0
         self.last_info: dict = {}
+        self._coef = None  # (sense, coefficients at its state), see _coefficients
 
     def own_velocity(self, theta: float, v: float, phi: float) -> tuple[float, float]:
         """Eqs 4-5 from proprioception."""
-        a1, a2, *_ = model.coefficients(theta, phi, self.sc.robot.d, self.k1)
-        return float(v * a1), float(v * a2)
+        x_dot, y_dot, _ = model._velocity_scalar(float(theta), float(v), float(phi), self.sc.robot.d, self.k1)
+        return x_dot, y_dot
+
+    def _coefficients(self, sense: Sense):
+        """(a, cos theta, sin theta, cos Phi) at sense's (theta, Phi), a = a1..a7 (Eqs 3, 9,
+        13); kept for the next tick, whose _own_motion_prev needs them at the same state."""
+        ct, st, cp = math.cos(sense.theta), math.sin(sense.theta), math.cos(sense.phi)
+        a = model._coefficients_cs(ct, st, cp, math.sin(sense.phi), self.sc.robot.d, self.k1)
+        self._coef = (sense, (a, ct, st, cp))
+        return a, ct, st, cp
 
     def _own_motion_prev(self, sense: Sense):
-        """Own centre velocity and acceleration over [t_{k-1}, t_k]."""
+        """Own centre velocity and acceleration over [t_{k-1}, t_k].
+
+        The state at t_{k-1} on the constraints (Eqs 4-6) and f of Eq 17 there with the
+        applied torque: only x_dot, y_dot (Eqs 4-5) and x_ddot, y_ddot (rows 1, 3) are
+        needed, and they depend on (theta, v, Phi, tau) alone: computed on floats.
+        """
         p = self.prev
         if p is None:
             return self.own_velocity(sense.theta, sense.v, sense.phi), (0.0, 0.0)
-        X = np.array([0.0, 0.0, 0.0, 0.0, p.theta, 0.0, p.v, p.phi])
-        X = model.project_to_constraints(X, self.sc.robot)
-        f = model.derivative(X, sense.tau_prev, self.sc.robot)
-        return (float(X[1]), float(X[3])), (float(f[1]), float(f[3]))
+        rp = self.sc.robot
+        v = float(p.v)
+        a, _, _, cp = self._coef[1] if self._coef is not None and self._coef[0] is p else self._coefficients(p)
+        tau1, tau2 = float(sense.tau_prev[0]), float(sense.tau_prev[1])
+        x_dd, y_dd, _, _ = model._rates_a(a, cp, v, tau1, tau2, rp.m, rp.d)
+        return (v * a[0], v * a[1]), (x_dd, y_dd)  # Eqs 4-5: v (a1, a2)
 
     def step(self, sense: Sense) -> tuple[Actuate, Radio, Estimate]:
         sc = self.sc
         c, rp, tp = sc.control, sc.robot, sc.target
         vel_prev, acc_prev = self._own_motion_prev(sense)
         t_prev = sense.t_s - self.dt
+        a, ct, st, _ = self._coefficients(sense)
+        own_vel = (sense.v * a[0], sense.v * a[1])  # = self.own_velocity(theta, v, Phi), Eqs 4-5
+        have_z = sense.camera is not None and sense.tracer is not None
+        z = _target_z_list(sense.camera[0], sense.camera[1], sense.tracer[0], sense.tracer[1]) if have_z else None
+
+        # target: predict to t_k (Eqs 94-96); its update with camera + tracer of t_k is
+        # handed to the bank, which runs it together with its own (independent filters)
+        target_update = None
+        if self.target.x is not None:
+            self.target.predict(self.F_hat, vel_prev, acc_prev)
+            if have_z:
+                target_update = (self.target, z)
 
         # teammates: update with tick k-1 receptions, predict to t_k (Eqs 69-71)
-        self.bank.step(t_prev, list(sense.receptions), vel_prev, acc_prev)
+        self.bank._step(t_prev, list(sense.receptions), vel_prev, acc_prev, target_update)
 
-        # target: predict to t_k, update with camera + tracer of t_k (Eqs 94-96)
-        own_vel = self.own_velocity(sense.theta, sense.v, sense.phi)
-        have_z = sense.camera is not None and sense.tracer is not None
         if self.target.x is None:
             if not have_z:
                 return self._idle(sense)
-            z = target_z(sense.camera[0], sense.camera[1], sense.tracer[0], sense.tracer[1])
             self.target.initialize(z, own_vel)
-        else:
-            self.target.predict(self.F_hat, vel_prev, acc_prev)
-            if have_z:
-                self.target.update(
-                    target_z(sense.camera[0], sense.camera[1], sense.tracer[0], sense.tracer[1])
-                )
-        x_it = self.target.x
-        rel_team = self.bank.relative()
+        x_it = self.target.x.tolist()
+        bank_x = self.bank.x.tolist()
+        rel_team = [row[:4] for row in bank_x]  # = self.bank.relative()
 
         # escape force and target acceleration (Eq 90, Eq 40 with estimates)
-        self.F_hat = escape_force_estimate(x_it[[0, 2]], rel_team[:, [0, 2]])
+        F_hat = _escape_force_xy(x_it[0], x_it[2], [(r[0], r[2]) for r in rel_team])
+        self.F_hat = np.array(F_hat)
         vt = (x_it[1] + own_vel[0], x_it[3] + own_vel[1])
         a_t = (
-            (tp.k_t * self.F_hat[0] - tp.c_t * vt[0]) / tp.m_t,
-            (tp.k_t * self.F_hat[1] - tp.c_t * vt[1]) / tp.m_t,
+            (tp.k_t * F_hat[0] - tp.c_t * vt[0]) / tp.m_t,
+            (tp.k_t * F_hat[1] - tp.c_t * vt[1]) / tp.m_t,
         )
 
         # group law (Eqs 100-103) and torques (Eqs 25-35)
@@ -90,38 +110,43 @@ class Brain:
         h = c.horizon_s if c.steering_law == "smooth" else self.dt
         q_d_d = (base[0] + q_dd_d[0] * h, base[1] + q_dd_d[1] * h)
         self.q_d_d = q_d_d
-        u1, u2, info = control.torques(sense.theta, sense.v, sense.phi, q_d_d, q_dd_d, c, rp)
+        u1, u2, info = control._torques_a(sense.v, sense.phi, q_d_d, q_dd_d, c, rp, a, ct, st)  # = control.torques
         if not (math.isfinite(u1) and math.isfinite(u2)):
             self.nonfinite_commands += 1
             u1, u2 = 0.0, 0.0
         self.last_info = info
         self.prev = sense
-        return self._messages(sense, (u1, u2))
+        return self._messages(sense, (u1, u2), x_it, bank_x, F_hat)
 
     def _idle(self, sense: Sense):
         self.prev = sense
         return self._messages(sense, (0.0, 0.0))
 
-    def _messages(self, sense: Sense, u: tuple[float, float]):
-        tau = model.actuator_step(
-            np.asarray(sense.tau_prev), np.asarray(sense.u_prev), np.asarray(u), self.dt, self.sc.robot
+    def _messages(self, sense: Sense, u: tuple[float, float], x_it=None, bank_x=None, F_hat=None):
+        """Actuate, Radio, Estimate for tick k; x_it, bank_x, F_hat: self.target.x,
+        self.bank.x and self.F_hat as lists if the caller has them."""
+        # model.actuator_step (Eqs 37-39) for the two channels, on floats
+        rp, dt = self.sc.robot, self.dt
+        tp, up = sense.tau_prev, sense.u_prev
+        u1, u2 = float(u[0]), float(u[1])
+        tau = (
+            model._actuator_scalar(float(tp[0]), float(up[0]), u1, rp.tau1_max, dt, rp.rho),
+            model._actuator_scalar(float(tp[1]), float(up[1]), u2, rp.tau2_max, dt, rp.rho),
         )
-        act = Actuate(robot=self.robot, k=sense.k, u=(float(u[0]), float(u[1])))
-        radio = Radio(
-            robot=self.robot,
-            k=sense.k,
-            theta=sense.theta,
-            v=sense.v,
-            phi=sense.phi,
-            tau=(float(tau[0]), float(tau[1])),
-        )
-        tx = self.target.x if self.target.x is not None else np.full(4, np.nan)
+        act = Actuate(robot=self.robot, k=sense.k, u=(u1, u2))
+        radio = Radio(robot=self.robot, k=sense.k, theta=sense.theta, v=sense.v, phi=sense.phi, tau=tau)
+        if x_it is None:
+            x_it = self.target.x.tolist() if self.target.x is not None else [math.nan] * 4
+        if bank_x is None:
+            bank_x = self.bank.x.tolist()
+        if F_hat is None:
+            F_hat = self.F_hat.tolist()
         est = Estimate(
             robot=self.robot,
             k=sense.k,
             teammates=tuple(self.bank.ids),
-            rel_pos=tuple((float(r[0]), float(r[2])) for r in self.bank.x),
-            target=tuple(float(v) for v in tx),
-            force=(float(self.F_hat[0]), float(self.F_hat[1])),
+            rel_pos=tuple([(r[0], r[2]) for r in bank_x]),
+            target=tuple(x_it),
+            force=(F_hat[0], F_hat[1]),
         )
         return act, radio, est

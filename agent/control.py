@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from agent.model import coefficients
+from agent.model import _coefficients_cs
 from agent.params import ControlParams, RobotParams
 
 
@@ -46,7 +46,8 @@ def desired_acceleration(
     ax = 0.0
     ay = 0.0
     two_sided = c.robot_spring == "two_sided"
-    for row in rel_team:
+    rows = rel_team.tolist() if isinstance(rel_team, np.ndarray) else rel_team
+    for row in rows:
         x, xd, y, yd = float(row[0]), float(row[1]), float(row[2]), float(row[3])
         R = math.hypot(x, y)
         if R > 1e-9 and (two_sided or R < R_R):
@@ -55,7 +56,7 @@ def desired_acceleration(
             ay += s * y
         ax += c.kd * xd  # k_d (q_dot_j - q_dot_i): always on
         ay += c.kd * yd
-    x, xd, y, yd = (float(v) for v in rel_target)
+    x, xd, y, yd = map(float, rel_target)
     R_it = math.hypot(x, y)
     kp_t, kd_t = gain_blend(R_it, c)
     if R_it > 1e-9:
@@ -81,11 +82,18 @@ def torques(
     theta, v, Phi: own proprioception. q_d_d: desired velocity (Eqs 28-29).
     Returns (u1, u2, info) with info = {"phi_d", "phi_d_dot"} for logging.
     """
+    k1 = r.inertia / (r.d * r.m)
+    ct, st = math.cos(theta), math.sin(theta)
+    a = _coefficients_cs(ct, st, math.cos(phi), math.sin(phi), r.d, k1)
+    return _torques_a(v, phi, q_d_d, q_dd_d, c, r, a, ct, st)
+
+
+def _torques_a(v, phi, q_d_d, q_dd_d, c: ControlParams, r: RobotParams, a, ct: float, st: float):
+    """`torques` given a = (a1..a7) at (theta, Phi) (model._coefficients_cs) and
+    ct, st = cos, sin theta: the brain shares them with its own velocity (Eqs 4-5)."""
     xd_d, yd_d = q_d_d
     xdd_d, ydd_d = q_dd_d
-    k1 = r.inertia / (r.d * r.m)
-    a1, a2, a3, a4, a5, a6, a7 = (float(a) for a in coefficients(theta, phi, r.d, k1))
-    ct, st = math.cos(theta), math.sin(theta)
+    a1, a2, a3, a4, a5, a6, a7 = a
     a9 = yd_d * ct - xd_d * st  # Eq 30
     a10 = yd_d * st + xd_d * ct
     b1 = ydd_d * ct - xdd_d * st  # Eq 32

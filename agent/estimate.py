@@ -48,30 +48,97 @@ def wrap_angle(a):
     return np.where(w == -math.pi, math.pi, w)
 
 
+def _wrap_scalar(a: float) -> float:
+    """wrap_angle on one float (Python's float % is numpy's np.mod: floored, same rounding)."""
+    w = (a + math.pi) % (2.0 * math.pi) - math.pi
+    return math.pi if w == -math.pi else w
+
+
+try:  # the gufunc behind np.linalg.inv, without that wrapper's per-call checks and errstate
+    from numpy.linalg import _umath_linalg
+
+    _INV_GUFUNC = _umath_linalg.inv
+except (ImportError, AttributeError):  # pragma: no cover - a numpy without it
+    _INV_GUFUNC = None
+
+
+def _inv(S: np.ndarray) -> np.ndarray:
+    """np.linalg.inv for float64 stacks (..., m, m), about 3 us cheaper per call.
+
+    A singular (or non-finite) S makes the gufunc return NaN; then np.linalg.inv runs and
+    raises LinAlgError (or returns NaN) exactly as before.
+    """
+    if _INV_GUFUNC is not None and S.dtype == np.float64:
+        S_inv = _INV_GUFUNC(S, signature="d->d")
+        # a failed inversion fills its whole matrix with NaN: one entry per matrix tells
+        if S_inv.ndim == 2:
+            if math.isfinite(S_inv[0, 0]):
+                return S_inv
+        elif all(map(math.isfinite, S_inv[..., 0, 0].ravel().tolist())):
+            return S_inv
+    return np.linalg.inv(S)
+
+
+_EYE: dict[int, np.ndarray] = {}
+
+
+def _eye(n: int) -> np.ndarray:
+    """Read-only identity (n, n), built once per n (the hot loop allocates none)."""
+    e = _EYE.get(n)
+    if e is None:
+        e = np.eye(n)
+        e.flags.writeable = False
+        _EYE[n] = e
+    return e
+
+
 # ---------------------------------------------------------------- teammate filter math
+
+
+def _teammate_terms(rx, ry, s: SensorParams, hypot, log):
+    """The range-dependent terms of Eqs 47, 52-60 at the estimate (rx, ry) = (x_ij, y_ij):
+    (zx, zy) of z_hat (Eq 60), (Theta_00, Theta_02 = Theta_10, Theta_12) (Eqs 52, 54, 56) and
+    (R_00, R_01 = R_10, R_11) of R_2^ij (Eqs 47, 58).
+
+    Floats (math.hypot, math.log) or arrays (np.hypot, np.log): the one copy of these formulas,
+    shared by teammate_hx / teammate_H / teammate_R and TeammateBank's per-filter fast path.
+    """
+    R = hypot(rx, ry)
+    lnR = log(R)
+    P = s.p0 + s.alpha * lnR  # Eq 43 without noise
+    zx, zy = P * rx / R, P * ry / R  # Eq 60
+    # Eqs 52, 54, 56: d(P cos Psi, P sin Psi) / d(x_ij, y_ij)
+    R2 = rx * rx + ry * ry
+    R3 = R2 * R
+    h00 = (ry * ry * P + s.alpha * rx * rx) / R3
+    h02 = -rx * ry * (s.p0 + s.alpha * (lnR - 1.0)) / R3
+    h12 = (rx * rx * P + s.alpha * ry * ry) / R3
+    # Eqs 47, 58: Q1 = [[-s P, c], [c P, s]] diag(sigma_psi, sigma_p); Q2 = [-s, c] sigma_psi sigma_p
+    c, sn = rx / R, ry / R
+    sp, sq = s.sigma_psi, s.sigma_p
+    q11, q12 = -sn * P * sp, c * sq
+    q21, q22 = c * P * sp, sn * sq
+    w1, w2 = -sn * sp * sq, c * sp * sq
+    r00 = q11 * q11 + q12 * q12 + w1 * w1
+    r01 = q11 * q21 + q12 * q22 + w1 * w2
+    r11 = q21 * q21 + q22 * q22 + w2 * w2
+    return zx, zy, h00, h02, h12, r00, r01, r11
 
 
 def teammate_hx(x: np.ndarray, s: SensorParams) -> np.ndarray:
     """Eq 60: z_hat^ij from X_hat_ij. x (..., 8) -> (..., 5)."""
-    rx, ry = x[..., 0], x[..., 2]
-    R = np.hypot(rx, ry)
-    P = s.p0 + s.alpha * np.log(R)
-    return np.stack([P * rx / R, P * ry / R, x[..., 4], x[..., 6], x[..., 7]], axis=-1)
+    zx, zy, *_ = _teammate_terms(x[..., 0], x[..., 2], s, np.hypot, np.log)
+    return np.stack([zx, zy, x[..., 4], x[..., 6], x[..., 7]], axis=-1)
 
 
 def teammate_H(x: np.ndarray, s: SensorParams) -> np.ndarray:  # noqa: N802
     """Eqs 52, 54, 56: Theta^ij (..., 5, 8) at X_hat_ij (columns d/dx_ij and d/dy_ij)."""
-    rx, ry = x[..., 0], x[..., 2]
-    R2 = rx * rx + ry * ry
-    R = np.sqrt(R2)
-    R3 = R2 * R
-    lnR = np.log(R)
-    P = s.p0 + s.alpha * lnR
+    _, _, h00, h02, h12, *_ = _teammate_terms(x[..., 0], x[..., 2], s, np.hypot, np.log)
     H = np.zeros(x.shape[:-1] + (5, 8))
-    H[..., 0, 0] = (ry * ry * P + s.alpha * rx * rx) / R3
-    H[..., 0, 2] = -rx * ry * (s.p0 + s.alpha * (lnR - 1.0)) / R3
-    H[..., 1, 0] = H[..., 0, 2]
-    H[..., 1, 2] = (rx * rx * P + s.alpha * ry * ry) / R3
+    H[..., 0, 0] = h00
+    H[..., 0, 2] = h02
+    H[..., 1, 0] = h02
+    H[..., 1, 2] = h12
     H[..., 2, 4] = 1.0
     H[..., 3, 6] = 1.0
     H[..., 4, 7] = 1.0
@@ -80,20 +147,12 @@ def teammate_H(x: np.ndarray, s: SensorParams) -> np.ndarray:  # noqa: N802
 
 def teammate_R(x: np.ndarray, s: SensorParams) -> np.ndarray:  # noqa: N802
     """Eqs 47, 58: R_2^ij (..., 5, 5) evaluated at the estimate."""
-    rx, ry = x[..., 0], x[..., 2]
-    R = np.hypot(rx, ry)
-    c, sn = rx / R, ry / R
-    P = s.p0 + s.alpha * np.log(R)
-    sp, sq = s.sigma_psi, s.sigma_p
-    # Q1 = [[-s P, c], [c P, s]] diag(sigma_psi, sigma_p); Q2 = [-s, c] sigma_psi sigma_p
-    q11, q12 = -sn * P * sp, c * sq
-    q21, q22 = c * P * sp, sn * sq
-    w1, w2 = -sn * sp * sq, c * sp * sq
+    *_, r00, r01, r11 = _teammate_terms(x[..., 0], x[..., 2], s, np.hypot, np.log)
     out = np.zeros(x.shape[:-1] + (5, 5))
-    out[..., 0, 0] = q11 * q11 + q12 * q12 + w1 * w1
-    out[..., 0, 1] = q11 * q21 + q12 * q22 + w1 * w2
-    out[..., 1, 0] = out[..., 0, 1]
-    out[..., 1, 1] = q21 * q21 + q22 * q22 + w2 * w2
+    out[..., 0, 0] = r00
+    out[..., 0, 1] = r01
+    out[..., 1, 0] = r01
+    out[..., 1, 1] = r11
     out[..., 2, 2] = s.sigma_theta**2
     out[..., 3, 3] = s.sigma_v**2
     out[..., 4, 4] = s.sigma_phi**2
@@ -102,7 +161,11 @@ def teammate_R(x: np.ndarray, s: SensorParams) -> np.ndarray:  # noqa: N802
 
 def teammate_z(rss, psi, theta, v, phi) -> np.ndarray:
     """Eqs 44, 53: the measurement vector from the raw sensor outputs (Eq 43)."""
-    return np.array([math.cos(psi) * rss, math.sin(psi) * rss, theta, v, phi])
+    return np.array(_teammate_z_list(rss, psi, theta, v, phi))
+
+
+def _teammate_z_list(rss, psi, theta, v, phi) -> list[float]:
+    return [math.cos(psi) * rss, math.sin(psi) * rss, theta, v, phi]
 
 
 def teammate_residual(z: np.ndarray, hx: np.ndarray) -> np.ndarray:
@@ -126,10 +189,54 @@ def relative_fx(x: np.ndarray, tau: np.ndarray, own_acc, r: RobotParams) -> np.n
     return f
 
 
+def _relative_fx_and_F_values(x_rows, tau_rows, own_acc, r: RobotParams, dt: float) -> list[float]:
+    """Per-filter fast path of Eqs 61, 66, 67 on floats, sharing the coefficients a1..a7.
+
+    x_rows: M lists of 8 floats, tau_rows: M pairs. Returns, filter after filter, the 8
+    values of `relative_fx` and the ten entries of F = I + df/dX dt (as
+    `_I8 + model.jacobian(x, tau) * dt`) at model._JACOBIAN_ENTRIES: the varying values
+    of the `_predict_layout` pack (the rest of F is _F_base(dt)).
+    """
+    m, d, k1 = model._constants(r)
+    ax, ay = own_acc[0], own_acc[1]
+    cos, sin = math.cos, math.sin
+    coefficients, rates, jacobian = model._coefficients_cs, model._rates_a, model._jacobian_a
+    out: list[float] = []
+    for (_, x_dot, _, y_dot, theta, theta_dot, v, phi), (tau1, tau2) in zip(x_rows, tau_rows):
+        cp, sp = cos(phi), sin(phi)
+        a = coefficients(cos(theta), sin(theta), cp, sp, d, k1)
+        x_dd, y_dd, th_dd, v_dot = rates(a, cp, v, tau1, tau2, m, d)
+        j14, j16, j17, j34, j36, j37, j56, j57, j66, j67 = jacobian(a, cp, sp, v, tau1, tau2, m, d, k1)
+        out += (
+            x_dot, x_dd - ax, y_dot, y_dd - ay, theta_dot, th_dd, v_dot, tau1,
+            j14 * dt, j16 * dt, j17 * dt, j34 * dt, j36 * dt, j37 * dt, j56 * dt, j57 * dt,
+            1.0 + j66 * dt, j67 * dt,  # (6, 6) is on the diagonal of I
+        )  # fmt: skip
+    return out
+
+
+assert model._JACOBIAN_ENTRIES[8] == (6, 6)  # the one entry on the diagonal (see above)
+_F_BASE: dict[float, np.ndarray] = {}
+
+
+def _F_base(dt: float) -> np.ndarray:
+    """I + J0 dt with J0 the constant part of df/dX (ones at (0,1), (2,3), (4,5))."""
+    F = _F_BASE.get(dt)
+    if F is None:
+        J0 = np.zeros((8, 8))
+        J0[0, 1] = J0[2, 3] = J0[4, 5] = 1.0
+        F = _I8 + J0 * dt
+        F.flags.writeable = False
+        _F_BASE[dt] = F
+    return F
+
+
 def ekf_predict(x, P, fx, F, Q, dt):
     """x+ = x + f dt (Euler, Eq 19), P+ = F P F' + Q. Works on stacks (..., n)."""
     x_new = x + dt * fx
-    P_new = F @ P @ np.swapaxes(F, -1, -2) + Q
+    if P.ndim == 2 and F.ndim == 2:  # one filter: ndarray.dot costs half of matmul's call
+        return x_new, F.dot(P).dot(F.T) + Q
+    P_new = F @ P @ F.swapaxes(-1, -2) + Q
     return x_new, P_new
 
 
@@ -139,15 +246,54 @@ def ekf_update(x, P, y, H, R):
     Stacks allowed: x (..., n), P (..., n, n), y (..., m), H (..., m, n), R (..., m, m).
     Returns (x, P, S) with S the innovation covariance (for NIS logging).
     """
-    Ht = np.swapaxes(H, -1, -2)
-    PHt = P @ Ht
-    S = H @ PHt + R
-    K = PHt @ np.linalg.inv(S)
-    x_new = x + (K @ y[..., None])[..., 0]
-    n = x.shape[-1]
-    I_KH = np.eye(n) - K @ H
-    P_new = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
+    x_new, P_new, S, _ = _ekf_update_inv(x, P, y, H, R)
     return x_new, P_new, S
+
+
+def _ekf_update_inv(x, P, y, H, R):
+    """`ekf_update` that also returns S^-1 (the NIS y' S^-1 y then needs no second solve)."""
+    if P.ndim == 2 and H.ndim == 2 and R.ndim == 2:  # one filter: ndarray.dot, as above
+        PHt = P.dot(H.T)
+        S = H.dot(PHt) + R
+        S_inv = _inv(S)
+        K = PHt.dot(S_inv)
+        x_new = x + K.dot(y)
+        I_KH = _eye(x.shape[-1]) - K.dot(H)
+        P_new = I_KH.dot(P).dot(I_KH.T) + K.dot(R).dot(K.T)
+        return x_new, P_new, S, S_inv
+    PHt = P @ H.swapaxes(-1, -2)
+    S = H @ PHt + R
+    S_inv = _inv(S)
+    K = PHt @ S_inv
+    x_new = x + (K @ y[..., None])[..., 0]
+    I_KH = _eye(x.shape[-1]) - K @ H
+    P_new = I_KH @ P @ I_KH.swapaxes(-1, -2) + K @ R @ K.swapaxes(-1, -2)
+    return x_new, P_new, S, S_inv
+
+
+def _joseph_predict(P, K, H, R, F, Q, C, W):
+    """F [(I - K H) P (I - K H)' + K R K'] F' + Q: the Joseph-form covariance update
+    (`ekf_update`) followed by the prediction (`ekf_predict`), evaluated as one product.
+
+    With C = [I - K H | K] (..., n, n + m) and W = blockdiag(P, R) (..., n + m, n + m) the
+    bracket is C W C', so the whole is G W G' + Q with G = F C. C and W are buffers the
+    caller owns (W zero outside its two blocks); F = I and Q = 0 give the update alone.
+    """
+    n = P.shape[-1]
+    np.subtract(_eye(n), K @ H, out=C[..., :n])
+    C[..., n:] = K
+    W[..., :n, :n] = P
+    W[..., n:, n:] = R
+    G = F @ C
+    return G @ W @ G.swapaxes(-1, -2) + Q
+
+
+def _gain(x, P, y, H, R):
+    """The gain half of `ekf_update` on stacks: (x + K y, K, S^-1), K = P H' S^-1."""
+    PHt = P @ H.swapaxes(-1, -2)
+    S_inv = _inv(H @ PHt + R)
+    K = PHt @ S_inv
+    return x + (K @ y[..., None])[..., 0], K, S_inv
 
 
 @dataclass
@@ -164,6 +310,53 @@ class Reception:
     tau2: float
 
 
+# constant part of Theta^ij (rows 2-4 select theta_j, v_j, Phi_j) and the flat (5 x 8)
+# indices of the entries _teammate_terms fills: (0,0), (0,2), (1,0), (1,2); likewise for R_2^ij
+_H_BASE = np.zeros((5, 8))
+_H_BASE[2, 4] = _H_BASE[3, 6] = _H_BASE[4, 7] = 1.0
+_H_BASE.flags.writeable = False
+_H_FLAT = (0, 2, 8, 10)
+_R_FLAT = (0, 1, 5, 6)
+
+
+class _Pack:
+    """Several (M, ...) arrays of one tick in one flat buffer, for M filters.
+
+    parts: (name, base, varying) with base the per-filter array (its constant entries are
+    written once) and varying the flat indices within base that change every tick (None:
+    all); either may instead be a list with one entry per filter. `fill(values)` writes
+    every varying entry with one `put`, values ordered filter after filter and, within a
+    filter, part after part; it returns the (M, ...) views, which are valid until the next
+    fill. The hot loop then builds no constant structure.
+    M = None: one filter, views of base's own shape.
+    """
+
+    def __init__(self, parts, M: int | None):
+        lead = () if M is None else (M,)
+        M = 1 if M is None else M
+        per_slot = [
+            (name, base if isinstance(base, list) else [base] * M, varying if isinstance(varying, list) else [varying] * M)
+            for name, base, varying in parts
+        ]
+        size = sum(M * bases[0].size for _, bases, _ in per_slot)
+        self.buf = np.empty(size)
+        self.views: dict[str, np.ndarray] = {}
+        offset, index = 0, [[] for _ in range(M)]
+        for name, bases, varyings in per_slot:
+            n = bases[0].size
+            view = self.buf[offset : offset + M * n].reshape(lead + bases[0].shape)
+            view[:] = np.array(bases).reshape(view.shape)
+            self.views[name] = view
+            for m, varying in enumerate(varyings):
+                index[m] += [offset + m * n + i for i in (range(n) if varying is None else varying)]
+            offset += M * n
+        self.index = np.array([i for slot in index for i in slot], dtype=np.intp)
+
+    def fill(self, values) -> dict[str, np.ndarray]:
+        self.buf.put(self.index, values)
+        return self.views
+
+
 class TeammateBank:
     """All of robot i's teammate filters, batched: x (M, 8), P (M, 8, 8)."""
 
@@ -176,6 +369,9 @@ class TeammateBank:
         self.last_heard = np.zeros(0)
         self.Q = teammate_Q(est, dt)
         self.nis = np.zeros(0)
+        # R_2^ij without its position block (Eq 58): the payload noise, constant
+        self._R2_payload = np.diag([0.0, 0.0, sensors.sigma_theta**2, sensors.sigma_v**2, sensors.sigma_phi**2])
+        self._packs: dict[str, tuple] = {}  # see _pack
 
     def _init_filter(self, rec: Reception, own_vel_prev) -> tuple[np.ndarray, np.ndarray]:
         """Start a filter from one reception: invert Eq 43 for range, payload for the rest."""
@@ -209,6 +405,15 @@ class TeammateBank:
         own_vel_prev, own_acc_prev: robot i's centre velocity and acceleration over
         [t_{k-1}, t_k] (from its own proprioception and applied torque).
         """
+        self._step(t_prev, receptions, own_vel_prev, own_acc_prev, None)
+
+    def _step(self, t_prev: float, receptions, own_vel_prev, own_acc_prev, target_update) -> None:
+        """`step`, and with target_update = (target, z) also `target.update(z)` (a
+        TargetFilter already predicted to t_k): when every teammate filter is updated, the
+        target's update rides in the same stack (zero-padded to 8 states and 5 outputs, see
+        _TARGET_PADDED), one set of numpy calls for both. The filters are independent, so
+        this is the same math as the two updates one after the other (Eqs 69-71, 94-96).
+        """
         if receptions:
             index = {j: n for n, j in enumerate(self.ids)}
             upd_rows, upd_z, upd_tau = [], [], []
@@ -219,28 +424,157 @@ class TeammateBank:
                     new.append(rec)
                     continue
                 upd_rows.append(n)
-                upd_z.append(teammate_z(rec.rss, rec.psi, rec.theta, rec.v, rec.phi))
+                upd_z.append(_teammate_z_list(rec.rss, rec.psi, rec.theta, rec.v, rec.phi))
                 upd_tau.append((rec.tau1, rec.tau2))
             if upd_rows:
-                rows = np.array(upd_rows)
-                xs, Ps = self.x[rows], self.P[rows]
-                z = np.array(upd_z)
-                H = teammate_H(xs, self.s)
-                Rm = teammate_R(xs, self.s)
-                y = teammate_residual(z, teammate_hx(xs, self.s))
-                xs, Ps, S = ekf_update(xs, Ps, y, H, Rm)
-                self.x[rows] = xs
-                self.P[rows] = Ps
-                self.tau[rows] = np.array(upd_tau)
+                # every filter heard once, in order (the usual tick): no gather / scatter
+                whole = upd_rows == list(range(len(self.ids)))
+                rows = slice(None) if whole else np.array(upd_rows)
+                if whole and not new:
+                    # the usual tick: every filter heard, none new, so none stale either
+                    self._update_predict(upd_z, upd_tau, own_acc_prev, target_update)
+                    self.last_heard[:] = t_prev
+                    return
+                if whole and target_update is not None:
+                    self._update_with_target(upd_z, *target_update)
+                    target_update = None
+                    self.tau = np.array(upd_tau, dtype=float)
+                elif whole:
+                    y, H, Rm = self._measurement(self.x, upd_z)
+                    self.x, self.P, _, _ = _ekf_update_inv(self.x, self.P, y, H, Rm)
+                    self.tau = np.array(upd_tau, dtype=float)
+                else:
+                    xs, Ps = self.x[rows], self.P[rows]
+                    y, H, Rm = self._measurement(xs, upd_z)
+                    xs, Ps, _, _ = _ekf_update_inv(xs, Ps, y, H, Rm)
+                    self.x[rows] = xs
+                    self.P[rows] = Ps
+                    self.tau[rows] = np.array(upd_tau)
                 self.last_heard[rows] = t_prev
             for rec in new:
                 x0, P0 = self._init_filter(rec, own_vel_prev)
                 self._insert(rec.sender, x0, P0, (rec.tau1, rec.tau2), t_prev)
+        if target_update is not None:
+            target_update[0].update(target_update[1])
         self._drop_stale(t_prev)
         if self.ids:
-            fx = relative_fx(self.x, self.tau, own_acc_prev, self.r)
-            F = _I8 + model.jacobian(self.x, self.tau, self.r) * self.dt  # Eq 61, 67
-            self.x, self.P = ekf_predict(self.x, self.P, fx, F, self.Q, self.dt)
+            # relative_fx and F = I + model.jacobian(x, tau) dt (Eqs 61, 66, 67) per filter
+            values = _relative_fx_and_F_values(self.x.tolist(), self.tau.tolist(), own_acc_prev, self.r, self.dt)
+            v = self._pack("predict", len(self.ids)).fill(values)
+            self.x, self.P = ekf_predict(self.x, self.P, v["fx"], v["F"], self.Q, self.dt)
+
+    def _pack(self, kind: str, M: int) -> _Pack:
+        """The reused _Pack of `kind` for M filters (rebuilt when M or dt changes)."""
+        key = (kind, M, self.dt)
+        pack = self._packs.get(kind)
+        if pack is None or pack[0] != key:
+            if kind == "predict":  # fx (8,) and F = I + df/dX dt (8, 8), Eqs 61, 66, 67
+                parts = [("fx", np.zeros(8), None), ("F", _F_base(self.dt), model._JACOBIAN_FLAT)]
+                pack = (key, _Pack(parts, M))
+            elif kind == "update":  # y (5,), Theta^ij (5, 8), R_2^ij (5, 5), Eqs 52-60
+                parts = [("y", np.zeros(5), None), ("H", _H_BASE, _H_FLAT), ("R", self._R2_payload, _R_FLAT)]
+                pack = (key, _Pack(parts, M))
+            elif kind == "predict+target":  # as "predict", then the target slot: F = I
+                parts = [
+                    ("fx", [np.zeros(8)] * (M + 1), [None] * M + [()]),
+                    ("F", [_F_base(self.dt)] * M + [_I8], [model._JACOBIAN_FLAT] * M + [()]),
+                ]
+                pack = (key, _Pack(parts, M + 1))
+            else:  # "update+target": M teammate filters, then the padded target filter
+                parts = [
+                    ("y", [np.zeros(5)] * (M + 1), [None] * M + [(0, 1, 2, 3)]),
+                    ("H", [_H_BASE] * M + [_TARGET_H_PADDED], [_H_FLAT] * M + [()]),
+                    ("R", [self._R2_payload] * M + [_target_R_padded(self.s)], [_R_FLAT] * M + [(0, 1, 5, 6)]),
+                ]
+                pack = (key, _Pack(parts, M + 1))
+            self._packs[kind] = pack
+        return pack[1]
+
+    def _update_predict(self, zs: list, taus: list, own_acc_prev, target_update) -> None:
+        """The update of every filter with zs (Eqs 69-70) and the prediction to t_k (Eq 71)
+        with the Joseph form and the prediction as one product (_joseph_predict); with
+        target_update = (target, z), target.update(z) rides in the same stack as an extra,
+        zero-padded filter with F = I and Q = 0 (see _TARGET_H_PADDED)."""
+        M = len(zs)
+        values = self._measurement_values(self.x, zs)
+        if target_update is None:
+            n, kind = M, "update"
+            x, P = self.x, self.P
+        else:
+            target, z = target_update
+            n, kind = M + 1, "update+target"
+            values += target._update_values(z)
+            x, P = self._stacks(M)
+            x[:M] = self.x
+            P[:M] = self.P
+            x[M, :4] = target.x
+            P[M, :4, :4] = target.P
+        u = self._pack(kind, M).fill(values)
+        x_post, K, S_inv = _gain(x, P, u["y"], u["H"], u["R"])
+        # F at the posterior (Eqs 61, 66, 67) with the senders' torques
+        values = _relative_fx_and_F_values(x_post[:M].tolist(), taus, own_acc_prev, self.r, self.dt)
+        p = self._pack("predict" if n == M else "predict+target", M).fill(values)
+        C, W, Q = self._joseph_buffers(M, n)
+        P_out = _joseph_predict(P, K, u["H"], u["R"], p["F"], Q, C, W)
+        self.x = x_post[:M] + self.dt * p["fx"][:M]  # Eq 19, as ekf_predict
+        self.P = P_out[:M]
+        self.tau = np.array(taus, dtype=float)
+        if n > M:
+            target._accept_update(x_post[M, :4], P_out[M, :4, :4], u["y"][M, :4], S_inv[M, :4, :4])
+
+    def _joseph_buffers(self, M: int, n: int):
+        """C (n, 8, 13), W (n, 13, 13) zero outside its blocks, Q (n, 8, 8): self.Q for
+        the M teammate filters, 0 for a target slot."""
+        key = (M, n)
+        got = self._packs.get("joseph")
+        if got is None or got[0] != key:
+            Q = np.zeros((n, 8, 8))
+            Q[:M] = self.Q
+            got = (key, (np.zeros((n, 8, 13)), np.zeros((n, 13, 13)), Q))
+            self._packs["joseph"] = got
+        return got[1]
+
+    def _update_with_target(self, zs: list, target: TargetFilter, z) -> None:
+        """Every teammate filter's update with zs, and target.update(z), in one stack."""
+        M = len(zs)
+        values = self._measurement_values(self.x, zs) + target._update_values(z)
+        v = self._pack("update+target", M).fill(values)
+        x, P = self._stacks(M)
+        x[:M] = self.x
+        P[:M] = self.P
+        x[M, :4] = target.x
+        P[M, :4, :4] = target.P
+        xs, Ps, _, S_inv = _ekf_update_inv(x, P, v["y"], v["H"], v["R"])
+        self.x, self.P = xs[:M], Ps[:M]
+        target._accept_update(xs[M, :4], Ps[M, :4, :4], v["y"][M, :4], S_inv[M, :4, :4])
+
+    def _stacks(self, M: int) -> tuple[np.ndarray, np.ndarray]:
+        """Zero (M + 1, 8) and (M + 1, 8, 8) inputs for _update_with_target; only [:M] and
+        the target's [M, :4(, :4)] are ever written, so the padding stays zero."""
+        got = self._packs.get("stacks")
+        if got is None or got[0] != M:
+            got = (M, (np.zeros((M + 1, 8)), np.zeros((M + 1, 8, 8))))
+            self._packs["stacks"] = got
+        return got[1]
+
+    def _measurement(self, xs: np.ndarray, zs: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(y, H, R) for the filters xs (M, 8) and measurements zs (M lists of 5): the
+        values of teammate_residual(z, teammate_hx), teammate_H and teammate_R, computed
+        per filter on floats (Eqs 52-60)."""
+        v = self._pack("update", len(zs)).fill(self._measurement_values(xs, zs))
+        return v["y"], v["H"], v["R"]
+
+    def _measurement_values(self, xs: np.ndarray, zs: list) -> list[float]:
+        """The varying values of the "update" pack: per filter y (5), Theta_00, Theta_02,
+        Theta_10, Theta_12, R_00, R_01, R_10, R_11."""
+        s = self.s
+        hyp, log = math.hypot, math.log
+        values: list[float] = []
+        for (rx, _, ry, _, theta, _, v, phi), z in zip(xs.tolist(), zs):
+            zx, zy, h00, h02, h12, r00, r01, r11 = _teammate_terms(rx, ry, s, hyp, log)
+            values += (z[0] - zx, z[1] - zy, _wrap_scalar(z[2] - theta), z[3] - v, z[4] - phi)
+            values += (h00, h02, h02, h12, r00, r01, r01, r11)
+        return values
 
     def _insert(self, j, x0, P0, tau, t):
         pos = int(np.searchsorted(np.array(self.ids, dtype=int), j))
@@ -253,9 +587,11 @@ class TeammateBank:
     def _drop_stale(self, t_now: float) -> None:
         if not self.ids:
             return
-        keep = (t_now - self.last_heard) <= self.e.teammate_timeout_s + 1e-9
-        if np.all(keep):
+        limit = self.e.teammate_timeout_s + 1e-9
+        # t - lh is monotone in lh, so all are kept iff the oldest is
+        if t_now - min(self.last_heard.tolist()) <= limit:
             return
+        keep = (t_now - self.last_heard) <= limit
         self.ids = [j for j, k in zip(self.ids, keep) if k]
         self.x, self.P = self.x[keep], self.P[keep]
         self.tau, self.last_heard = self.tau[keep], self.last_heard[keep]
@@ -281,36 +617,69 @@ def target_matrices(tp: TargetParams, dt: float, sigma_t: float):
 
 TARGET_H = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [1.0, 0, 0, 0], [0, 0, 1.0, 0]])  # Eq 81
 
+# The target's update zero-padded to a teammate filter's sizes (8 states, 5 outputs) for
+# TeammateBank._update_with_target: H and y padded with zeros and R with a unit variance,
+# so the padded output has zero gain and the padded states zero covariance and gain.
+_TARGET_H_PADDED = np.pad(TARGET_H, ((0, 1), (0, 4)))
+
+
+def _target_R_padded(s: SensorParams) -> np.ndarray:  # noqa: N802
+    """target_R's constant part (tracer noise, Eq 82) padded with a unit fifth variance."""
+    return np.diag([0.0, 0.0, s.sigma_tracer_x**2, s.sigma_tracer_y**2, 1.0])
+
 
 def target_R(x: np.ndarray, s: SensorParams) -> np.ndarray:  # noqa: N802
     """Eqs 79, 82: R_2^it (4, 4) at the estimate."""
-    rx, ry = float(x[0]), float(x[2])
+    r00, r01, r11 = _target_R_block(float(x[0]), float(x[2]), s)
+    return np.array(
+        [
+            [r00, r01, 0.0, 0.0],
+            [r01, r11, 0.0, 0.0],
+            [0.0, 0.0, s.sigma_tracer_x**2, 0.0],
+            [0.0, 0.0, 0.0, s.sigma_tracer_y**2],
+        ]
+    )
+
+
+def _target_R_block(rx: float, ry: float, s: SensorParams) -> tuple[float, float, float]:
+    """Eqs 79, 82: the camera block (R_00, R_01 = R_10, R_11) of R_2^it at (x_it, y_it)."""
     R = math.hypot(rx, ry)
     sp, sR = s.sigma_psi_cam, s.sigma_R
     q11, q12 = -ry * sp, rx / R * sR
     q21, q22 = rx * sp, ry / R * sR
     w1, w2 = -ry * sp * sR / R, rx * sp * sR / R
-    out = np.zeros((4, 4))
-    out[0, 0] = q11 * q11 + q12 * q12 + w1 * w1
-    out[0, 1] = out[1, 0] = q11 * q21 + q12 * q22 + w1 * w2
-    out[1, 1] = q21 * q21 + q22 * q22 + w2 * w2
-    out[2, 2] = s.sigma_tracer_x**2
-    out[3, 3] = s.sigma_tracer_y**2
-    return out
+    r00 = q11 * q11 + q12 * q12 + w1 * w1
+    r01 = q11 * q21 + q12 * q22 + w1 * w2
+    r11 = q21 * q21 + q22 * q22 + w2 * w2
+    return r00, r01, r11
 
 
 def target_z(cam_range, cam_bearing, tracer_x, tracer_y) -> np.ndarray:
     """Eqs 74, 77."""
-    return np.array(
-        [cam_range * math.cos(cam_bearing), cam_range * math.sin(cam_bearing), tracer_x, tracer_y]
-    )
+    return np.array(_target_z_list(cam_range, cam_bearing, tracer_x, tracer_y))
+
+
+def _target_z_list(cam_range, cam_bearing, tracer_x, tracer_y) -> list[float]:
+    return [cam_range * math.cos(cam_bearing), cam_range * math.sin(cam_bearing), tracer_x, tracer_y]
 
 
 def escape_force_estimate(rel_target_pos, rel_team_pos) -> np.ndarray:
     """Eq 90 with r_hat_jt = r_hat_it - r_hat_ij. rel_target_pos (2,), rel_team_pos (M, 2)."""
-    pts = np.vstack([np.asarray(rel_target_pos)[None, :], np.asarray(rel_target_pos) - rel_team_pos])
-    d2 = np.sum(pts * pts, axis=1)
-    return np.sum(pts / d2[:, None], axis=0)
+    tx, ty = (float(c) for c in rel_target_pos)
+    team = np.asarray(rel_team_pos, dtype=float).reshape(-1, 2).tolist()
+    return np.array(_escape_force_xy(tx, ty, team))
+
+
+def _escape_force_xy(tx: float, ty: float, team) -> tuple[float, float]:
+    """Eq 90 on floats: r_hat_it = (tx, ty), team = rows (x_ij, y_ij, ...) of r_hat_ij."""
+    d2 = tx * tx + ty * ty
+    fx, fy = tx / d2, ty / d2
+    for row in team:
+        px, py = tx - row[0], ty - row[1]  # r_hat_jt = r_hat_it - r_hat_ij
+        d2 = px * px + py * py
+        fx += px / d2
+        fy += py / d2
+    return fx, fy
 
 
 class TargetFilter:
@@ -320,6 +689,8 @@ class TargetFilter:
         self.tp, self.s, self.dt = tp, sensors, dt
         self.phi, self.B, self.Q = target_matrices(tp, dt, est.target_sigma_t)
         self.v0 = est.initial_velocity_sigma
+        R_tracer = np.diag([0.0, 0.0, sensors.sigma_tracer_x**2, sensors.sigma_tracer_y**2])
+        self._pack = _Pack([("y", np.zeros(4), None), ("R", R_tracer, (0, 1, 4, 5))], None)
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
         self.nis = float("nan")
@@ -333,19 +704,42 @@ class TargetFilter:
     def predict(self, F_hat, own_vel_prev, own_acc_prev) -> None:
         """Eq 88: X_it+ = phi_t X_it + B_t F_hat dt + (h - X_dot_Ci) dt."""
         tp, dt = self.tp, self.dt
-        corr = np.array(
-            [
-                0.0,
-                (-tp.c_t / tp.m_t * own_vel_prev[0] - own_acc_prev[0]) * dt,
-                0.0,
-                (-tp.c_t / tp.m_t * own_vel_prev[1] - own_acc_prev[1]) * dt,
-            ]
+        corr = (
+            0.0,
+            (-tp.c_t / tp.m_t * own_vel_prev[0] - own_acc_prev[0]) * dt,
+            0.0,
+            (-tp.c_t / tp.m_t * own_vel_prev[1] - own_acc_prev[1]) * dt,
         )
-        fx = (self.phi @ self.x + self.B @ np.asarray(F_hat) * dt + corr - self.x) / dt
-        self.x, self.P = ekf_predict(self.x, self.P, fx, self.phi, self.Q, dt)
+        # the 4-vector on floats: fx = (phi_t x + B_t F_hat dt + corr - x) / dt
+        x = self.x.tolist()
+        f0, f1 = float(F_hat[0]), float(F_hat[1])
+        fx = [
+            (
+                p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3] * x[3]
+                + (b[0] * f0 + b[1] * f1) * dt
+                + c
+                - xi
+            )
+            / dt
+            for p, b, c, xi in zip(self.phi.tolist(), self.B.tolist(), corr, x)
+        ]
+        self.x, self.P = ekf_predict(self.x, self.P, np.array(fx), self.phi, self.Q, dt)
 
     def update(self, z: np.ndarray) -> None:
-        y = z - TARGET_H @ self.x  # Eq 89
-        Rm = target_R(self.x, self.s)
-        self.x, self.P, S = ekf_update(self.x, self.P, y, TARGET_H, Rm)
-        self.nis = float(y @ np.linalg.solve(S, y))
+        """Eqs 89-92 (Joseph form) with z = [R cos Psi, R sin Psi, x_tracer, y_tracer]."""
+        v = self._pack.fill(self._update_values(z))
+        y, Rm = v["y"], v["R"]  # = z - TARGET_H x (Eq 89) and target_R(x)
+        x, P, _, S_inv = _ekf_update_inv(self.x, self.P, y, TARGET_H, Rm)
+        self._accept_update(x, P, y, S_inv)
+
+    def _update_values(self, z) -> list[float]:
+        """y = z - TARGET_H x (Eq 89) and the camera block of target_R(x) (Eqs 79, 82)."""
+        x0, _, x2, _ = self.x.tolist()
+        z0, z1, z2, z3 = z.tolist() if isinstance(z, np.ndarray) else map(float, z)
+        r00, r01, r11 = _target_R_block(x0, x2, self.s)
+        return [z0 - x0, z1 - x2, z2 - x0, z3 - x2, r00, r01, r01, r11]
+
+    def _accept_update(self, x, P, y, S_inv) -> None:
+        """Store an update's result (copies: x, P may be views into a stack) and its NIS."""
+        self.x, self.P = np.array(x), np.array(P)
+        self.nis = float(y.dot(S_inv).dot(y))

@@ -36,36 +36,126 @@ def _p(params: RobotParams | None) -> RobotParams:
 
 def coefficients(theta, phi, d: float, k1: float):
     """a1..a7 of Eqs 3, 9, 13 (arrays broadcast like theta, phi)."""
-    ct, st = np.cos(theta), np.sin(theta)
-    cp, sp = np.cos(phi), np.sin(phi)
-    a1 = cp * ct - st * sp / 2.0
-    a2 = st * cp + ct * sp / 2.0
+    return _coefficients_cs(np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi), d, k1)
+
+
+def _coefficients_cs(ct, st, cp, sp, d: float, k1: float):
+    """a1..a7 of Eqs 3, 9, 13 from cos/sin of theta and Phi.
+
+    The one copy of these formulas: plain arithmetic, so it runs on Python floats (the
+    single-state fast paths below) and on numpy arrays (the public batched functions) alike.
+    """
+    # (x * 0.5 is x / 2 exactly, and cheaper in CPython)
+    a1 = cp * ct - st * sp * 0.5
+    a2 = st * cp + ct * sp * 0.5
     a3 = sp / (2.0 * d)
-    a4 = sp * ct + st * cp / 2.0
-    a5 = st * sp - ct * cp / 2.0
+    a4 = sp * ct + st * cp * 0.5
+    a5 = st * sp - ct * cp * 0.5
     a6 = a1 * a1 + a2 * a2 + k1 * d * a3 * a3
-    a7 = k1 * cp / 2.0 * a3 - a5 * a2 - a4 * a1
+    a7 = k1 * cp * 0.5 * a3 - a5 * a2 - a4 * a1
     return a1, a2, a3, a4, a5, a6, a7
+
+
+def _rates(ct, st, cp, sp, v, tau1, tau2, m: float, d: float, k1: float):
+    """The nonlinear rows of Eq 17: (x_ddot, y_ddot, theta_ddot, v_dot).
+
+    Floats or arrays (see _coefficients_cs); `derivative` and the scalar paths share it.
+    """
+    return _rates_a(_coefficients_cs(ct, st, cp, sp, d, k1), cp, v, tau1, tau2, m, d)
+
+
+def _rates_a(a, cp, v, tau1, tau2, m: float, d: float):
+    """`_rates` from the coefficients a = (a1..a7) of `_coefficients_cs` (Eqs 15, 17)."""
+    a1, a2, a3, a4, a5, a6, a7 = a
+    vv, tv, r7, t2 = v * v, tau1 * v, a7 / a6, tau2 / (m * a6)  # common factors
+    v_dot = (tau2 / m - tv * a7) / a6  # Eq 15 solved for v_dot
+    x_dd = -vv * a2 * a3 - tv * (a1 * r7 + a4) + t2 * a1
+    y_dd = vv * a1 * a3 - tv * (a2 * r7 + a5) + t2 * a2
+    th_dd = tv * (cp / (2.0 * d) - a3 * r7) + t2 * a3
+    return x_dd, y_dd, th_dd, v_dot
+
+
+def _jacobian_entries(ct, st, cp, sp, v, tau1, tau2, m: float, d: float, k1: float):
+    """The ten non-constant entries of df/dX (Eq 17), floats or arrays, in the order
+    J[1,4], J[1,6], J[1,7], J[3,4], J[3,6], J[3,7], J[5,6], J[5,7], J[6,6], J[6,7]."""
+    return _jacobian_a(_coefficients_cs(ct, st, cp, sp, d, k1), cp, sp, v, tau1, tau2, m, d, k1)
+
+
+def _jacobian_a(a, cp, sp, v, tau1, tau2, m: float, d: float, k1: float):
+    """`_jacobian_entries` from the coefficients a = (a1..a7) of `_coefficients_cs`.
+
+    Eq 17 is Eqs 10-12 with v_dot of Eq 15 substituted:
+        x_ddot = v_dot a1 - tau1 v a4 - v^2 a3 a2          (Eq 10)
+        y_ddot = v_dot a2 - tau1 v a5 + v^2 a3 a1          (Eq 11)
+        theta_ddot = v_dot a3 + tau1 v cos(Phi) / (2d)     (Eq 12)
+        v_dot = (tau2 / m - tau1 v a7) / a6                (Eq 15)
+    so df/dX follows by the chain rule through v_dot (a6, a7 and a3 do not depend on theta).
+    """
+    a1, a2, a3, a4, a5, a6, a7 = a
+    # partial derivatives of the coefficients (derived by hand, checked by finite differences):
+    # d/dtheta: a1 -> -a2, a2 -> a1, a4 -> -a5, a5 -> a4;  d/dPhi: a1 -> -a4, a2 -> -a5,
+    # a4 -> a1, a5 -> a2, a3 -> cos(Phi) / (2d)
+    a3_p = cp / (2.0 * d)
+    a6_p = -2.0 * (a1 * a4 + a2 * a5) + 2.0 * k1 * d * a3 * a3_p
+    a7_p = k1 / 2.0 * (-sp * a3 + cp * a3_p) - (a2 * a2 - a5 * a5) - (a1 * a1 - a4 * a4)
+    inv6 = 1.0 / a6
+    tv, vv = tau1 * v, v * v
+    v_dot = (tau2 / m - tv * a7) * inv6  # Eq 15
+    vd_v = -tau1 * a7 * inv6  # d v_dot / d v
+    vd_p = -(tv * a7_p + v_dot * a6_p) * inv6  # d v_dot / d Phi
+    # row 1 (x_ddot): d/dtheta, d/dv, d/dPhi
+    j14 = -v_dot * a2 + tv * a5 - vv * a3 * a1
+    j16 = vd_v * a1 - tau1 * a4 - 2.0 * v * a3 * a2
+    j17 = vd_p * a1 - v_dot * a4 - tv * a1 - vv * (a3_p * a2 - a3 * a5)
+    # row 3 (y_ddot)
+    j34 = v_dot * a1 - tv * a4 - vv * a3 * a2
+    j36 = vd_v * a2 - tau1 * a5 + 2.0 * v * a3 * a1
+    j37 = vd_p * a2 - v_dot * a5 - tv * a2 + vv * (a3_p * a1 - a3 * a4)
+    # row 5 (theta_ddot)
+    j56 = vd_v * a3 + tau1 * a3_p
+    j57 = vd_p * a3 + v_dot * a3_p - tv * sp / (2.0 * d)
+    # row 6 (v_dot)
+    return j14, j16, j17, j34, j36, j37, j56, j57, vd_v, vd_p
+
+
+# (row, column) of the _jacobian_entries values, and their flat indices in an (8, 8) matrix
+_JACOBIAN_ENTRIES = ((1, 4), (1, 6), (1, 7), (3, 4), (3, 6), (3, 7), (5, 6), (5, 7), (6, 6), (6, 7))
+_JACOBIAN_FLAT = tuple(8 * r + c for r, c in _JACOBIAN_ENTRIES)
+
+
+def _constants(p: RobotParams) -> tuple[float, float, float]:
+    """(m, d, k1) with k1 = I / (d m) (Eq 13)."""
+    return p.m, p.d, p.inertia / (p.d * p.m)
+
+
+def _rates_scalar(theta: float, v: float, phi: float, tau1: float, tau2: float, m, d, k1):
+    """Single-state fast path of `_rates` on Python floats (math, no numpy)."""
+    return _rates(math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi), v, tau1, tau2, m, d, k1)
+
+
+def _velocity_scalar(theta: float, v: float, phi: float, d: float, k1: float):
+    """Eqs 4-6 on floats: (x_dot, y_dot, theta_dot) = v (a1, a2, a3)."""
+    a1, a2, a3, *_ = _coefficients_cs(math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi), d, k1)
+    return v * a1, v * a2, v * a3
 
 
 def derivative(state, tau, params: RobotParams | None = None) -> np.ndarray:
     """f(X, tau) of Eq 17. state (..., 8), tau (..., 2) -> (..., 8)."""
-    p = _p(params)
+    m, d, k1 = _constants(_p(params))
     X = np.asarray(state, dtype=float)
     u = np.asarray(tau, dtype=float)
-    m, d = p.m, p.d
-    k1 = p.inertia / (d * m)
     theta, v, phi = X[..., 4], X[..., 6], X[..., 7]
     tau1, tau2 = u[..., 0], u[..., 1]
-    a1, a2, a3, a4, a5, a6, a7 = coefficients(theta, phi, d, k1)
-    v_dot = (tau2 / m - tau1 * v * a7) / a6  # Eq 15 solved for v_dot
+    x_dd, y_dd, th_dd, v_dot = _rates(
+        np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi), v, tau1, tau2, m, d, k1
+    )
     out = np.empty(np.broadcast_shapes(X.shape, u.shape[:-1] + (8,)))
     out[..., 0] = X[..., 1]
-    out[..., 1] = -v * v * a2 * a3 - tau1 * v * (a1 * a7 / a6 + a4) + tau2 * a1 / (m * a6)
+    out[..., 1] = x_dd
     out[..., 2] = X[..., 3]
-    out[..., 3] = v * v * a1 * a3 - tau1 * v * (a2 * a7 / a6 + a5) + tau2 * a2 / (m * a6)
+    out[..., 3] = y_dd
     out[..., 4] = X[..., 5]
-    out[..., 5] = tau1 * v * (np.cos(phi) / (2.0 * d) - a3 * a7 / a6) + tau2 * a3 / (m * a6)
+    out[..., 5] = th_dd
     out[..., 6] = v_dot
     out[..., 7] = tau1
     return out
@@ -77,58 +167,21 @@ def jacobian(state, tau, params: RobotParams | None = None) -> np.ndarray:
     f depends on x_dot, y_dot, theta_dot linearly (rows 0, 2, 4) and on (theta, v, Phi)
     nonlinearly (rows 1, 3, 5, 6); row 7 is constant.
     """
-    p = _p(params)
+    m, d, k1 = _constants(_p(params))
     X = np.asarray(state, dtype=float)
     u = np.asarray(tau, dtype=float)
-    m, d = p.m, p.d
-    k1 = p.inertia / (d * m)
     theta, v, phi = X[..., 4], X[..., 6], X[..., 7]
     tau1, tau2 = u[..., 0], u[..., 1]
-    cp, sp = np.cos(phi), np.sin(phi)
-    a1, a2, a3, a4, a5, a6, a7 = coefficients(theta, phi, d, k1)
-    # partial derivatives of the coefficients (derived by hand, checked by finite differences)
-    a1_t, a1_p = -a2, -a4
-    a2_t, a2_p = a1, -a5
-    a3_p = cp / (2.0 * d)
-    a4_t, a4_p = -a5, a1
-    a5_t, a5_p = a4, a2
-    a6_p = 2.0 * (a1 * a1_p + a2 * a2_p) + 2.0 * k1 * d * a3 * a3_p  # a6 does not depend on theta
-    a7_p = k1 / 2.0 * (-sp * a3 + cp * a3_p) - (a5_p * a2 + a5 * a2_p) - (a4_p * a1 + a4 * a1_p)
-    # a7 does not depend on theta
-    inv6 = 1.0 / a6
+    entries = _jacobian_entries(
+        np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi), v, tau1, tau2, m, d, k1
+    )
     shape = np.broadcast_shapes(X.shape[:-1], u.shape[:-1])
     J = np.zeros(shape + (8, 8))
     J[..., 0, 1] = 1.0
     J[..., 2, 3] = 1.0
     J[..., 4, 5] = 1.0
-
-    # row 1: x_ddot = -v^2 a2 a3 - tau1 v (a1 a7/a6 + a4) + tau2 a1/(m a6)
-    J[..., 1, 4] = -v * v * a2_t * a3 - tau1 * v * (a1_t * a7 * inv6 + a4_t) + tau2 * a1_t / m * inv6
-    J[..., 1, 6] = -2.0 * v * a2 * a3 - tau1 * (a1 * a7 * inv6 + a4)
-    d_a1a7_a6 = (a1_p * a7 + a1 * a7_p) * inv6 - a1 * a7 * a6_p * inv6 * inv6
-    J[..., 1, 7] = (
-        -v * v * (a2_p * a3 + a2 * a3_p)
-        - tau1 * v * (d_a1a7_a6 + a4_p)
-        + tau2 / m * (a1_p * inv6 - a1 * a6_p * inv6 * inv6)
-    )
-    # row 3: y_ddot = v^2 a1 a3 - tau1 v (a2 a7/a6 + a5) + tau2 a2/(m a6)
-    J[..., 3, 4] = v * v * a1_t * a3 - tau1 * v * (a2_t * a7 * inv6 + a5_t) + tau2 * a2_t / m * inv6
-    J[..., 3, 6] = 2.0 * v * a1 * a3 - tau1 * (a2 * a7 * inv6 + a5)
-    d_a2a7_a6 = (a2_p * a7 + a2 * a7_p) * inv6 - a2 * a7 * a6_p * inv6 * inv6
-    J[..., 3, 7] = (
-        v * v * (a1_p * a3 + a1 * a3_p)
-        - tau1 * v * (d_a2a7_a6 + a5_p)
-        + tau2 / m * (a2_p * inv6 - a2 * a6_p * inv6 * inv6)
-    )
-    # row 5: theta_ddot = tau1 v (cPhi/(2d) - a3 a7/a6) + tau2 a3/(m a6)
-    J[..., 5, 6] = tau1 * (cp / (2.0 * d) - a3 * a7 * inv6)
-    d_a3a7_a6 = (a3_p * a7 + a3 * a7_p) * inv6 - a3 * a7 * a6_p * inv6 * inv6
-    J[..., 5, 7] = tau1 * v * (-sp / (2.0 * d) - d_a3a7_a6) + tau2 / m * (
-        a3_p * inv6 - a3 * a6_p * inv6 * inv6
-    )
-    # row 6: v_dot = (tau2/m - tau1 v a7) / a6
-    J[..., 6, 6] = -tau1 * a7 * inv6
-    J[..., 6, 7] = -tau1 * v * a7_p * inv6 - (tau2 / m - tau1 * v * a7) * a6_p * inv6 * inv6
+    for (r, c), value in zip(_JACOBIAN_ENTRIES, entries):
+        J[..., r, c] = value
     return J
 
 
@@ -245,3 +298,14 @@ def actuator_step(tau_prev, u_prev, u_now, dt: float, params: RobotParams | None
     s_now = saturate(u_now, lim)
     s_prev = saturate(u_prev, lim)
     return np.asarray(tau_prev) * e + (s_now + s_prev * e) * dt / (2.0 * p.rho)
+
+
+def _clip_scalar(u: float, lim: float) -> float:
+    """Eq 37 on one float (NaN passes through, as with np.clip)."""
+    return -lim if u < -lim else (lim if u > lim else u)
+
+
+def _actuator_scalar(tau_prev: float, u_prev: float, u_now: float, lim: float, dt: float, rho: float):
+    """`actuator_step` (Eqs 37-39) for one channel on floats (same expression and order)."""
+    e = math.exp(-dt / rho)
+    return tau_prev * e + (_clip_scalar(u_now, lim) + _clip_scalar(u_prev, lim) * e) * dt / (2.0 * rho)

@@ -19,7 +19,11 @@ from world.core import World
 
 
 class LogBuilder:
-    """Preallocated RunLog arrays; slots are robot ids 0..n_slots-1."""
+    """Preallocated RunLog arrays; slots are robot ids 0..n_slots-1.
+
+    The agents' rows are kept as the messages' tuples and written into the arrays in bulk
+    by `build` (a few numpy calls for the whole run instead of several per robot and tick).
+    """
 
     def __init__(self, sc: Scenario, n_ticks: int, n_slots: int):
         K, N = n_ticks, n_slots
@@ -35,6 +39,10 @@ class LogBuilder:
         self.est_target = np.full((K, N, 4), nan)
         self.est_force = np.full((K, N, 2), nan)
         self.membership: list[dict] = []
+        self._rows: list[tuple[int, int]] = []  # see agent_row
+        self._row_values: list[float] = []
+        self._rel: list[tuple[int, int, int]] = []
+        self._rel_values: list[float] = []
 
     def world_row(self, k: int, world: World) -> None:
         for i, X in world.robots.items():
@@ -43,18 +51,36 @@ class LogBuilder:
         self.force[k] = world.true_force()
 
     def agent_row(self, k, robot, act, est) -> None:
-        self.u[k, robot] = act.u
+        # flat lists of plain numbers, written into the arrays by _write_agent_rows
+        self._rows.append((k, robot))
+        self._row_values.extend(act.u)
+        self._row_values.extend(est.target)
+        self._row_values.extend(est.force)
         for j, p in zip(est.teammates, est.rel_pos):
-            if j < self.est_rel.shape[2]:
-                self.est_rel[k, robot, j] = p
-        self.est_target[k, robot] = est.target
-        self.est_force[k, robot] = est.force
+            self._rel.append((k, robot, j))
+            self._rel_values.extend(p)
+
+    def _write_agent_rows(self) -> None:
+        """u, est_target, est_force and est_rel of every agent_row so far (in order)."""
+        if self._rows:
+            k, robot = np.array(self._rows, dtype=np.intp).T
+            values = np.array(self._row_values, dtype=float).reshape(-1, 8)  # u 2, target 4, force 2
+            self.u[k, robot] = values[:, 0:2]
+            self.est_target[k, robot] = values[:, 2:6]
+            self.est_force[k, robot] = values[:, 6:8]
+        if self._rel:
+            k, robot, j = np.array(self._rel, dtype=np.intp).T
+            p = np.array(self._rel_values, dtype=float).reshape(-1, 2)
+            keep = j < self.est_rel.shape[2]  # teammate slots beyond the log are not recorded
+            self.est_rel[k[keep], robot[keep], j[keep]] = p[keep]
+        self._rows, self._row_values, self._rel, self._rel_values = [], [], [], []
 
     def tau_row(self, k, world: World) -> None:
         for i, tau in world.tau.items():
             self.tau[k, i] = tau
 
     def build(self, clock: str = "inprocess") -> RunLog:
+        self._write_agent_rows()
         sc = self.sc
         return RunLog(
             t=self.t,

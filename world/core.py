@@ -19,7 +19,7 @@ from agent.params import Scenario
 from agent.protocol import Radio, Sense
 from world import sensors
 from world.physics import step_bodies
-from world.target import escape_force, force_noise
+from world.target import _escape_force_xy, force_noise
 
 # spawn keys of the per-entity generators (SeedSequence(seed, spawn_key=...))
 KEY_TARGET = 0
@@ -100,24 +100,29 @@ class World:
     def sense(self) -> dict[int, Sense]:
         """Sense_k for every live robot (sorted ids; noise from each robot's own generator)."""
         s = self.sc.sensors
-        txy = (self.target[0], self.target[2])
+        T = self.target.tolist()
+        txy = (T[0], T[2])
         n = len(self.robots)
         out = {}
         for i in self.ids():
-            X = self.robots[i]
+            X = self.robots[i].tolist()
             rng = self.rng_sensors[i]
             rxy = (X[0], X[2])
+            tau = self.tau[i].tolist()
+            u_prev = self.u_prev[i].tolist()
+            w = rng.standard_normal(sensors.CAMERA_NORMALS + sensors.TRACER_NORMALS).tolist()
             out[i] = Sense(
                 robot=i,
                 k=self.k,
                 t_s=self.t,
-                theta=float(X[4]),
-                v=float(X[6]),
-                phi=float(X[7]),
-                tau_prev=(float(self.tau[i][0]), float(self.tau[i][1])),
-                u_prev=(float(self.u_prev[i][0]), float(self.u_prev[i][1])),
-                camera=sensors.camera(rxy, txy, rng, s),
-                tracer=sensors.tracer(rxy, txy, rng, s),
+                theta=X[4],
+                v=X[6],
+                phi=X[7],
+                tau_prev=(tau[0], tau[1]),
+                u_prev=(u_prev[0], u_prev[1]),
+                # sensors.camera then sensors.tracer, their normals drawn in one call
+                camera=sensors._camera(rxy, txy, w[: sensors.CAMERA_NORMALS], s),
+                tracer=sensors._tracer(rxy, txy, w[sensors.CAMERA_NORMALS :], s),
                 receptions=tuple(self.pending[i]),
                 n_alive=n,
             )
@@ -129,21 +134,22 @@ class World:
         the geometry of t_k, delivered with sense_{k+1}."""
         s = self.sc.sensors
         by_sender = sorted((r for r in radios if r.robot in self.robots), key=lambda r: r.robot)
+        xy = {i: (X[0], X[2]) for i, X in ((i, X.tolist()) for i, X in self.robots.items())}
+        nw = sensors.RECEPTION_NORMALS
         for i in self.ids():
-            Xi = self.robots[i]
-            rng = self.rng_sensors[i]
-            for r in by_sender:
-                if r.robot == i:
-                    continue
-                Xj = self.robots[r.robot]
+            heard = [r for r in by_sender if r.robot != i]
+            if not heard:
+                continue
+            # sensors.reception per packet, in sender order; the normals drawn in one call
+            w = self.rng_sensors[i].standard_normal(nw * len(heard)).tolist()
+            pending = self.pending[i]
+            for n, r in enumerate(heard):
                 payload = (r.theta, r.v, r.phi, r.tau[0], r.tau[1])
-                self.pending[i].append(
-                    sensors.reception((Xi[0], Xi[2]), (Xj[0], Xj[2]), r.robot, payload, rng, s)
-                )
+                pending.append(sensors._reception(xy[i], xy[r.robot], r.robot, payload, w[n * nw : (n + 1) * nw], s))
 
     def step(self, commands: dict[int, tuple[float, float]]) -> None:
         """Actuators then RK4 to t_{k+1}. A missing or non-finite command holds u_{k-1}."""
-        rp = self.sc.robot
+        rp, dt = self.sc.robot, self.dt
         ids = self.ids()
         for i in ids:
             u = commands.get(i)
@@ -151,13 +157,20 @@ class World:
                 if u is not None:
                     self.rejected_commands += 1
                 u = self.u_prev[i]
-            u = np.asarray(u, dtype=float)
-            self.tau[i] = model.actuator_step(self.tau[i], self.u_prev[i], u, self.dt, rp)
-            self.u_prev[i] = u
-        noise = force_noise(self.rng_target, self.sc.target, self.dt)
+            u1, u2 = float(u[0]), float(u[1])
+            (t1, t2), (p1, p2) = self.tau[i].tolist(), self.u_prev[i].tolist()
+            # model.actuator_step (Eqs 37-39) on floats
+            self.tau[i] = np.array(
+                [
+                    model._actuator_scalar(t1, p1, u1, rp.tau1_max, dt, rp.rho),
+                    model._actuator_scalar(t2, p2, u2, rp.tau2_max, dt, rp.rho),
+                ]
+            )
+            self.u_prev[i] = np.array([u1, u2])
+        noise = force_noise(self.rng_target, self.sc.target, dt)
         R = np.array([self.robots[i] for i in ids]).reshape(len(ids), 8)
         T = np.array([self.tau[i] for i in ids]).reshape(len(ids), 2)
-        R, self.target = step_bodies(R, self.target, T, noise, self.dt, rp, self.sc.target)
+        R, self.target = step_bodies(R, self.target, T, noise, dt, rp, self.sc.target)
         for n, i in enumerate(ids):
             self.robots[i] = R[n]
         self.k += 1
@@ -166,5 +179,5 @@ class World:
         ids = self.ids()
         if not ids:
             return np.zeros(2)
-        xy = np.array([[self.robots[i][0], self.robots[i][2]] for i in ids])
-        return escape_force(xy, (self.target[0], self.target[2]))
+        xy = [self.robots[i][[0, 2]].tolist() for i in ids]
+        return np.array(_escape_force_xy(xy, float(self.target[0]), float(self.target[2])))
