@@ -36,7 +36,7 @@ def machine() -> dict:
 
 def hunt_up(robots: int, duration: float, clock: str, extra=()) -> dict:
     cmd = [sys.executable, "-m", "tools", "up", "hunt", "--robots", str(robots), "--duration", str(duration),
-           "--clock", clock, "--json", *extra]
+           "--clock", clock, "--json", "--no-record", *extra]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
     if out.returncode != 0:
         raise SystemExit(f"hunt up failed ({out.returncode}):\n{out.stderr[-2000:]}")

@@ -1,7 +1,8 @@
-"""The `hunt` command line: `sim` (in-process), `up` (processes over Zenoh), `world`, `agent`, `router`.
+"""The `hunt` command line: `sim` (in-process), `up` (processes over Zenoh), `world`, `agent`,
+`router`, and the recording tools `record`, `report`, `plot`, `mcap recover`.
 
-Exit status: 0 success, 2 bad usage or scenario (one line "hunt: error: ..." on stderr),
-1 an output file could not be written, 130 interrupted.
+Exit status: 0 success, 2 bad usage, scenario or recording (one line "hunt: error: ..." on
+stderr), 1 an output file could not be written, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -33,11 +34,14 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-def _scenario_args(p: argparse.ArgumentParser) -> None:
+def _scenario_args(p: argparse.ArgumentParser, optional: bool = False) -> None:
     p.add_argument(
         "scenario",
         metavar="SCENARIO",
-        help=f"a built-in scenario ({', '.join(BUILTINS)}) or the path of a .toml scenario file",
+        nargs="?" if optional else None,
+        help=f"a built-in scenario ({', '.join(BUILTINS)}) or the path of a .toml scenario file"
+        + (" (optional: without it the recording holds no scenario and `hunt report` cannot "
+           "summarize it)" if optional else ""),
     )
     p.add_argument(
         "--robots",
@@ -168,6 +172,14 @@ def build_parser() -> argparse.ArgumentParser:
         help="the router's endpoint (default: a free port on 127.0.0.1, printed on stderr)",
     )
     _run_args(up, connect=False)
+    rec = up.add_mutually_exclusive_group()
+    rec.add_argument(
+        "--record",
+        metavar="FILE.mcap",
+        help="record the run into FILE.mcap (default: runs/<timestamp>-<scenario>.mcap)",
+    )
+    rec.add_argument("--no-record", action="store_true",
+                     help="do not start the recorder (default: record)")
     up.set_defaults(func=cmd_up)
 
     world = sub.add_parser(
@@ -208,7 +220,65 @@ def build_parser() -> argparse.ArgumentParser:
     router.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:7447",
                         help="endpoint to listen on (default: tcp/127.0.0.1:7447)")
     router.set_defaults(func=cmd_router)
+    _recording_parsers(sub)
     return parser
+
+
+def _recording_parsers(sub) -> None:
+    record = sub.add_parser(
+        "record",
+        help="record a run (hunt/NAME/**) into an MCAP file, with Foxglove channels",
+        description="Subscribe to every message of run NAME (truth included) and write them to "
+        "FILE.mcap (zstd chunks of at most 64 KiB, indexed; JSON channels with JSON Schemas; "
+        "Foxglove scene, transforms and log channels). SCENARIO and its overrides, as given to "
+        "`hunt world`, are stored in the file's metadata for `hunt report`. Ends shortly after "
+        "the world says the run is done, when the world leaves, or on SIGTERM/Ctrl-C, always "
+        "with a complete file.",
+    )
+    record.add_argument("file", metavar="FILE.mcap", help="the recording to write (overwritten)")
+    _scenario_args(record, optional=True)
+    _run_args(record)
+    record.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
+                        help="the world's clock, stored in the metadata (default: unknown)")
+    record.add_argument("--grace-s", type=float, default=0.5, metavar="S",
+                        help="keep recording S wall seconds after the run is done (default: 0.5)")
+    record.add_argument("--flush-interval-s", type=float, default=1.0, metavar="S",
+                        help="close a chunk at the latest S seconds after its first message, so a "
+                        "killed recorder loses at most that much (default: 1.0)")
+    record.set_defaults(func=cmd_record)
+
+    report = sub.add_parser(
+        "report",
+        help="the summary of a recorded run (the same numbers as `hunt sim` / `hunt up`)",
+        description="Print the summary of the run recorded in FILE.mcap, computed from the file "
+        "only, with the code of `hunt sim` and `hunt up`.",
+    )
+    report.add_argument("file", metavar="FILE.mcap", help="a recording of `hunt record` / `hunt up`")
+    _output_args(report, plots=False)
+    report.set_defaults(func=cmd_report)
+
+    plot = sub.add_parser(
+        "plot",
+        help="the figures of a recorded run (as `hunt sim --plots`), optionally a GIF",
+        description="Write the figures of `hunt sim --plots` for the run recorded in FILE.mcap.",
+    )
+    plot.add_argument("file", metavar="FILE.mcap", help="a recording of `hunt record` / `hunt up`")
+    plot.add_argument("--out", metavar="DIR", required=True, help="directory of the PNGs (created)")
+    plot.add_argument("--animate", action="store_true", help="also write DIR/run.gif (default: no GIF)")
+    plot.set_defaults(func=cmd_plot)
+
+    mcap = sub.add_parser("mcap", help="MCAP file tools (recover)",
+                          description="MCAP file tools.")
+    tools_sub = mcap.add_subparsers(dest="mcap_command", metavar="TOOL", required=True)
+    recover = tools_sub.add_parser(
+        "recover",
+        help="rebuild an indexed file from one cut short (recorder killed, disk full)",
+        description="Copy every complete chunk and every metadata record of IN, an MCAP file that "
+        "may be cut short, into OUT, a complete indexed MCAP file.",
+    )
+    recover.add_argument("input", metavar="IN", help="the damaged or cut-short MCAP file")
+    recover.add_argument("output", metavar="OUT", help="the file to write (not IN)")
+    recover.set_defaults(func=cmd_mcap_recover)
 
 
 # --------------------------------------------------------------------------------- output
@@ -372,6 +442,76 @@ def cmd_agent(args: argparse.Namespace) -> int:
     from agent.node import main as agent_main
 
     return agent_main(args)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    if args.scenario is None:
+        given = [flag for flag, v in (("--set", args.sets), ("--robots", args.robots),
+                                      ("--duration", args.duration), ("--seed", args.seed)) if v]
+        if given:
+            raise UsageError(f"{given[0]} needs a SCENARIO")
+        scenario = None
+    else:
+        scenario = _load(args)
+    if not (args.grace_s >= 0 and math.isfinite(args.grace_s)):
+        raise UsageError(f"--grace-s must be >= 0, got {args.grace_s}")
+    _positive("--flush-interval-s", args.flush_interval_s)
+    from tools.recorder import main as record_main
+
+    return record_main(args, scenario)
+
+
+def _recording_error(e) -> int:
+    print(f"{PROG}: error: {' '.join(str(e).split())}", file=sys.stderr)
+    return 2
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from tools.mcap_io import RecordingError
+    from tools.report import load_run, warn_partial
+
+    try:
+        data = load_run(args.file)
+    except RecordingError as e:
+        return _recording_error(e)
+    warn_partial(data, args.file, PROG)
+    return _finish(args, data.scenario, data.log, data.wall_s, data.extra)
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from tools.mcap_io import RecordingError
+    from tools.report import plot
+
+    try:
+        paths = plot(args.file, args.out, args.animate)
+    except RecordingError as e:
+        return _recording_error(e)
+    except OSError as e:
+        print(f"{PROG}: error: cannot write figures to {args.out}: {e.strerror}", file=sys.stderr)
+        return 1
+    for p in paths:
+        print(p)
+    return 0
+
+
+def cmd_mcap_recover(args: argparse.Namespace) -> int:
+    from tools.mcap_io import RecordingError, recover_files
+
+    try:
+        r = recover_files(args.input, args.output)
+    except RecordingError as e:
+        return _recording_error(e)
+    except OSError as e:
+        print(f"{PROG}: error: cannot write {args.output}: {e.strerror}", file=sys.stderr)
+        return 1
+    if r.complete:
+        what = "it was complete"
+    else:
+        what = (f"kept {r.good_bytes} of {r.size} bytes; the rest was lost"
+                + (f" ({r.why})" if r.why else ""))
+    print(f"{PROG} mcap recover: wrote {args.output}: {r.messages} messages from {r.chunks} chunks, "
+          f"{r.metadata} metadata records; {what}", file=sys.stderr)
+    return 0
 
 
 def cmd_router(args: argparse.Namespace) -> int:

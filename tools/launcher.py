@@ -1,6 +1,8 @@
-"""`hunt up`: router, world and N agents as separate OS processes on this machine.
+"""`hunt up`: router, recorder, world and N agents as separate OS processes on this machine.
 
-The launcher spawns the processes (each opens its own zenoh session after it started),
+The launcher spawns the processes (each opens its own zenoh session after it started; the
+recorder after the router and before the world, and waits for its liveliness token so the
+recording misses nothing of tick 0),
 listens to truth and estimates like a recorder would, rebuilds the RunLog when the world
 says "done", prints the same summary as `hunt sim`, and ends every process it started: also
 on Ctrl-C, SIGTERM, or a child that dies (children also get SIGTERM if the launcher dies).
@@ -235,6 +237,61 @@ class Interrupted(Exception):
     pass
 
 
+RECORDER_READY_TIMEOUT_S = 20.0  # s wall, recorder start -> its liveliness token is visible
+RECORDER_QUIET_S = 10.0  # s wall after the run: the recorder normally ends by itself by then
+RECORDER_DRAIN_TIMEOUT_S = 600.0  # s wall, SIGTERM -> the recorder wrote what it had received
+
+
+def recording_path(args, sc: Scenario) -> str | None:
+    """--record FILE, None for --no-record, else runs/<timestamp>-<scenario>.mcap (not taken)."""
+    if getattr(args, "no_record", False):
+        return None
+    if getattr(args, "record", None):
+        return args.record
+    stem = f"runs/{time.strftime('%Y%m%d-%H%M%S')}-{sc.name}"
+    path, n = f"{stem}.mcap", 1
+    while os.path.exists(path):
+        n += 1
+        path = f"{stem}-{n}.mcap"
+    return path
+
+
+def wait_recorder(session, run: str, proc: subprocess.Popen, timeout_s: float) -> bool:
+    """Until the recorder's liveliness token is visible (its subscriptions are declared)."""
+    from tools.recorder import key_recorder_alive
+
+    key = key_recorder_alive(run)
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            return False
+        for reply in session.liveliness().get(key, timeout=0.5):
+            if reply.ok is not None:
+                return True
+        time.sleep(0.05)
+    return False
+
+
+def end_recorder(proc: subprocess.Popen | None, run_ok: bool) -> None:
+    """Let the recorder finish its file. It ends by itself shortly after the run is done; after
+    a failed or interrupted run, or if it is still busy after RECORDER_QUIET_S (a backlog on a
+    loaded machine), it gets SIGTERM: it then stops listening, writes everything it has
+    received and ends with a complete file, which may take a while with a long backlog."""
+    if proc is None or proc.poll() is not None:
+        return
+    if run_ok:
+        try:
+            proc.wait(timeout=RECORDER_QUIET_S)
+            return
+        except subprocess.TimeoutExpired:
+            print("hunt up: the recorder is still writing; asking it to finish", file=sys.stderr, flush=True)
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=RECORDER_DRAIN_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        print("hunt: error: the recorder did not finish its file", file=sys.stderr)
+
+
 def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
     """Run the processes; return (exit status, RunLog or None, extra summary fields)."""
     listen = args.listen or f"tcp/127.0.0.1:{free_port()}"
@@ -245,6 +302,8 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
     children = Children()
     collector = Collector()
     got_signal = []
+    record = recording_path(args, sc)
+    recorder = None
 
     def _on_signal(signum, frame):
         got_signal.append(signum)
@@ -264,6 +323,14 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
             session.declare_subscriber(P.key_world(run, "clock"), collector.on_clock),
             session.declare_subscriber(P.key_world(run, "stats"), collector.on_stats),
         ]
+        if record is not None:
+            recorder = children.spawn(
+                "recorder",
+                ["record", record, *scenario_argv(args), "--connect", listen, "--run", run, "--clock", args.clock],
+            )
+            if not wait_recorder(session, run, recorder, RECORDER_READY_TIMEOUT_S):
+                print(f"hunt: error: the recorder did not get ready (run '{run}', file {record})", file=sys.stderr)
+                return 1, None, {}
         world = children.spawn(
             "world",
             ["world", *scenario_argv(args), "--connect", listen, "--run", run, "--clock", args.clock,
@@ -287,6 +354,7 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
                     p.wait(timeout=5.0)
                 except subprocess.TimeoutExpired:
                     pass
+        end_recorder(recorder, world.returncode == 0)
         for s in subs:
             s.undeclare()
         failed = [f for f in children.failed() if f[0] != "router"]
@@ -305,6 +373,7 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
             "wall_s": tick_wall,
             "startup_s": max(0.0, wall - tick_wall),
             "messages": collector.stats or {"rejected": None, "late": None},
+            "recording": record if recorder is not None and recorder.returncode == 0 else None,
         }
         return status, log, extra
     except Interrupted:
@@ -313,6 +382,9 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
     finally:
         for s, h in old.items():
             signal.signal(s, h)
-        children.end_all()
+        try:
+            end_recorder(recorder, run_ok=False)  # no-op after a normal end; else a complete file
+        finally:
+            children.end_all()
         if session is not None:
             session.close()

@@ -120,6 +120,7 @@ def run(sc: Scenario, progress: bool = False) -> RunLog:
     for i in range(sc.run.robots):
         world.add_robot(i)
         brains[i] = Brain(sc, i)
+        log.membership.append({"t_s": 0.0, "robot": i, "event": "join"})
     events = sorted(sc.schedule.events, key=lambda e: e[0])
     next_id = sc.run.robots
     ev = 0

@@ -1,0 +1,504 @@
+"""The distributed runtime as real processes: `hunt router`, `hunt world`, `hunt agent`, `hunt up`.
+
+Every test starts its own router on a free loopback port (multicast scouting is off in
+agent.transport), uses a unique run name, and ends every process it started by PID
+(tests/runtime_helpers.Procs: SIGTERM, then SIGKILL). The test process itself opens a zenoh
+client session to observe the clock, truth and stats, and to publish garbage.
+
+Acceptance list of the runtime issue:
+  1. lockstep over Zenoh == in-process, bit for bit (trajectory .npz and JSON summary);
+  2. robots join and leave a running world (a 4th agent joins, a SIGKILLed one leaves);
+  3. no robot subscribes to truth (a publisher on it has no matching subscriber);
+  4. thousands of malformed messages are counted and dropped, nothing crashes, the run is
+     still bit for bit the in-process one;
+  5. an agent with no world / no router / an id in use exits with a clear error;
+  6. `hunt up` leaves no process behind (SIGTERM, SIGINT, a child that dies);
+  7. realtime clock smoke test.
+Tests that currently fail on a known library gap are at the end of the file so that
+`pytest -x` runs everything else first.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import time
+import uuid
+
+import numpy as np
+import pytest
+import zenoh
+
+from agent import protocol as P
+from tests.runtime_helpers import (
+    OVERSIZE_BYTES,
+    ClockWatch,
+    Procs,
+    StatsWatch,
+    alive,
+    alive_robots,
+    children_of,
+    client_session,
+    garbage,
+    loopback_endpoint,
+    no_traceback,
+    proc_cmdline,
+    template,
+    wait_for,
+)
+from tools.launcher import Collector, runlog_from_messages
+from tools.scenario_files import load_scenario
+from tools.sim import run as sim_run
+
+# ----------------------------------------------------------------------------- constants
+
+DT_S = 0.05  # s, run.dt_s of the built-in scenarios
+RUN_TIMEOUT_S = 90.0  # s wall, for one lockstep run of <= 40 simulated s
+FULL_RUN_TIMEOUT_S = 120.0  # s wall, for the full 120 s hunt (measured ~15 s here)
+JOIN_TIMEOUT_S = 20.0  # s wall, from starting agents until their tokens are visible
+EXIT_TIMEOUT_S = 15.0  # s wall, a process that should be ending
+LEAVE_TOL_S = 0.5  # s simulated, from the SIGKILL of an agent to its leave event
+JOIN_NEWCOMER_AT_S = 5.0  # s simulated, start the 4th agent once the clock passes this
+KILL_AT_S = 15.0  # s simulated, SIGKILL an agent once the clock passes this
+MATCH_TIMEOUT_S = 5.0  # s wall, for a declared subscriber to be seen as matching
+NO_MATCH_OBSERVE_S = 1.0  # s wall, how long "no subscriber on truth" is watched per phase
+FLOOD_SETTLE_S = 1.5  # s wall, after the flood, before the run is allowed to start
+NO_WORLD_JOIN_TIMEOUT_S = 2.0  # --join-timeout-s of the agent that finds no world
+NO_WORLD_EXIT_MAX_S = 4.5  # s wall, process start -> exit status 3 (issue: "within ~4 s")
+UP_STARTED_TIMEOUT_S = 30.0  # s wall, until `hunt up` printed "starting"
+UP_EXIT_MAX_S = 10.0  # s wall, `hunt up` must end within this after a signal / a dead child
+CHILDREN_OF_UP = 7  # router + recorder + world + 4 agents of the hunt scenario
+GARBAGE_SEED = 20240601  # rng of the garbage payloads
+GARBAGE_PER_WORLD_KEY = 150  # payloads per actuate/radio key
+GARBAGE_PER_SENSE_KEY = 400  # payloads per agent sense key
+GARBAGE_CLOCK = 300  # payloads on the clock
+LOCKSTEP_CASES = [(3, 30.0), (2, None)]  # (seed, duration s); None: the scenario's 120 s
+IGNORED_SUMMARY_KEYS = {
+    "wall_s", "realtime_factor", "clock", "messages", "membership_events", "startup_s", "recording",
+}
+
+ROBOTS_HUNT = 4  # run.robots of the hunt scenario
+
+
+# ----------------------------------------------------------------------------- fixtures
+
+
+@pytest.fixture
+def procs(tmp_path):
+    group = Procs(tmp_path / "procs")
+    yield group
+    group.close()
+
+
+@pytest.fixture
+def endpoint(procs):
+    ep = loopback_endpoint()
+    procs.router(ep)
+    return ep
+
+
+@pytest.fixture
+def session(endpoint):
+    s = client_session(endpoint)
+    yield s
+    s.close()
+
+
+@pytest.fixture
+def run_name(request):
+    stem = re.sub(r"[^A-Za-z0-9]+", "-", request.node.name).strip("-")[:40]
+    return f"{stem}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+def world_args(run: str, ep: str, *extra: str) -> list[str]:
+    return ["world", "hunt", "--connect", ep, "--run", run, *extra]
+
+
+def agent_args(run: str, ep: str, *extra: str) -> list[str]:
+    return ["agent", "--connect", ep, "--run", run, *extra]
+
+
+def json_line(text: str) -> dict:
+    lines = [ln for ln in text.splitlines() if ln.startswith("{")]
+    assert len(lines) == 1, f"expected one JSON line on stdout, got:\n{text}"
+    return json.loads(lines[0])
+
+
+# ------------------------------------------------------------- 1. lockstep == in-process
+
+
+@pytest.fixture(scope="module")
+def lockstep_runs(tmp_path_factory):
+    """(seed, duration) -> the `hunt up --clock lockstep` and `hunt sim` outputs, run once."""
+    group = Procs(tmp_path_factory.mktemp("lockstep"))
+    cache: dict = {}
+
+    def get(seed: int, duration: float | None) -> dict:
+        if (seed, duration) in cache:
+            return cache[(seed, duration)]
+        tag = f"s{seed}-d{duration or 'default'}"
+        common = ["hunt", "--seed", str(seed)] + ([] if duration is None else ["--duration", str(duration)])
+        a, b = group.out_dir / f"{tag}-up.npz", group.out_dir / f"{tag}-sim.npz"
+        timeout = RUN_TIMEOUT_S if duration is not None else FULL_RUN_TIMEOUT_S
+        up = group.start(f"up-{tag}", "up", *common, "--no-record", "--clock", "lockstep", "--run",
+                         f"lockstep-{tag}-{os.getpid()}-{uuid.uuid4().hex[:6]}",
+                         "--trajectory", str(a), "--json")
+        rc_up = up.wait(timeout)
+        sim = group.start(f"sim-{tag}", "sim", *common, "--trajectory", str(b), "--json")
+        rc_sim = sim.wait(timeout)
+        out = {"up": up, "sim": sim, "rc_up": rc_up, "rc_sim": rc_sim, "npz_up": a, "npz_sim": b}
+        cache[(seed, duration)] = out
+        return out
+
+    yield get
+    group.close()
+
+
+@pytest.mark.parametrize(
+    ("seed", "duration"),
+    [pytest.param(s, d, marks=[pytest.mark.slow] if d is None else [], id=f"seed{s}-{d or 120:g}s")
+     for s, d in LOCKSTEP_CASES],
+)
+def test_lockstep_over_zenoh_equals_in_process_bit_for_bit(lockstep_runs, seed, duration):
+    r = lockstep_runs(seed, duration)
+    assert r["rc_up"] == 0, r["up"].stderr()[-3000:]
+    assert r["rc_sim"] == 0, r["sim"].stderr()[-3000:]
+    no_traceback(r["up"], r["sim"])
+    with np.load(r["npz_up"]) as a, np.load(r["npz_sim"]) as b:
+        assert sorted(a.files) == sorted(b.files) == ["robots", "t", "target"]
+        for name in a.files:
+            assert a[name].dtype == b[name].dtype and a[name].shape == b[name].shape, name
+            assert np.array_equal(a[name], b[name], equal_nan=True), (
+                f"{name} differs: max |diff| {np.nanmax(np.abs(a[name] - b[name]))}"
+            )
+    up, sim = json_line(r["up"].stdout()), json_line(r["sim"].stdout())
+    assert up["clock"] == "lockstep" and sim["clock"] == "inprocess"
+    assert up["steps"] == sim["steps"] == round((duration or 120.0) / DT_S)
+    assert {k: v for k, v in up.items() if k not in IGNORED_SUMMARY_KEYS} == {
+        k: v for k, v in sim.items() if k not in IGNORED_SUMMARY_KEYS
+    }
+    assert up["messages"]["rejected"] == 0 and up["messages"]["late"] == 0, up["messages"]
+
+
+# -------------------------------------------------------- 2. membership with real processes
+
+
+def test_robots_join_and_leave_a_running_world(procs, endpoint, session, run_name):
+    run, ep = run_name, endpoint
+    watch, collector, stats = ClockWatch(), Collector(), StatsWatch()
+    event_wall: dict[tuple[int, str], float] = {}
+
+    def on_truth(sample):
+        collector.on_truth(sample)
+        msg, _, _ = P.decode(sample.payload.to_bytes(), P.Truth)
+        for _, rid, kind in msg.events:
+            event_wall.setdefault((rid, kind), time.monotonic())
+
+    subs = [
+        session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock),
+        session.declare_subscriber(P.key_world(run, "truth"), on_truth),
+        session.declare_subscriber(P.key_world(run, "stats"), stats.on_stats),
+    ]
+    duration = 40.0
+    world = procs.start("world", *world_args(run, ep, "--robots", "3", "--duration", str(duration),
+                                              "--clock", "lockstep"))
+    first = {i: procs.start(f"agent{i}", *agent_args(run, ep, "--id", str(i))) for i in range(3)}
+    watch.wait_until(lambda c: c.state == "running" and c.t_s >= JOIN_NEWCOMER_AT_S, RUN_TIMEOUT_S,
+                     f"the clock to pass {JOIN_NEWCOMER_AT_S} s")
+    t_newcomer = watch.latest().t_s
+    newcomer = procs.start("agent3", *agent_args(run, ep))
+    wait_for(lambda: (3, "join") in event_wall, JOIN_TIMEOUT_S, "the 4th agent's join event")
+    join_wall_s = event_wall[(3, "join")] - newcomer.t_start
+    watch.wait_until(lambda c: c.t_s >= KILL_AT_S, RUN_TIMEOUT_S, f"the clock to pass {KILL_AT_S} s")
+    victim = 1
+    t_kill = watch.latest().t_s
+    first[victim].signal(signal.SIGKILL)
+    kill_wall = time.monotonic()
+
+    assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
+    survivors = {i: p for i, p in first.items() if i != victim} | {3: newcomer}
+    for rid, p in survivors.items():
+        assert p.wait(EXIT_TIMEOUT_S) == 0, f"agent {rid}: {p.stderr()[-2000:]}"
+    assert first[victim].wait(EXIT_TIMEOUT_S) == -signal.SIGKILL
+    no_traceback(world, *survivors.values())
+    wait_for(lambda: stats.get(P.key_world(run, "stats")), EXIT_TIMEOUT_S, "the world's stats")
+    for s in subs:
+        s.undeclare()
+
+    steps = round(duration / DT_S)
+    assert sorted(collector.truth) == list(range(steps + 1)), "truth is missing ticks"
+    events = [(t, r, kind) for k in sorted(collector.truth) for (t, r, kind) in collector.truth[k].events]
+    assert events[:3] == [(0.0, 0, "join"), (0.0, 1, "join"), (0.0, 2, "join")], events
+    joins3 = [t for t, r, kind in events if r == 3 and kind == "join"]
+    leaves = [(t, r) for t, r, kind in events if kind == "leave"]
+    assert len(joins3) == 1 and joins3[0] >= t_newcomer >= JOIN_NEWCOMER_AT_S, (joins3, t_newcomer)
+    assert leaves == [(leaves[0][0], victim)], f"exactly one leave, of robot {victim}: {events}"
+    t_leave = leaves[0][0]
+    leave_wall_s = event_wall[(victim, "leave")] - kill_wall
+    print(f"\n[membership] newcomer started at t = {t_newcomer:.2f} s, joined at t = {joins3[0]:.2f} s "
+          f"({join_wall_s:.2f} s wall after its process started); SIGKILL at t = {t_kill:.2f} s, "
+          f"leave at t = {t_leave:.2f} s ({t_leave - t_kill:.2f} s simulated, {leave_wall_s:.2f} s wall); "
+          f"longest clock gap {max(g for g, _ in watch.gaps_s):.2f} s wall; stats {stats.get(P.key_world(run, 'stats'))}")
+    assert t_kill >= KILL_AT_S
+    assert t_kill <= t_leave <= t_kill + LEAVE_TOL_S, (t_kill, t_leave)
+    assert f"dropping robot {victim}" not in world.stderr(), "removed for missed deadlines, not by liveliness"
+    k_join, k_leave = round(joins3[0] / DT_S), round(t_leave / DT_S)
+    for k, m in collector.truth.items():
+        assert (3 in m.robots) == (k >= k_join), k
+        assert (victim in m.robots) == (k < k_leave), k
+        assert {0, 2} <= set(m.robots), k
+
+
+# ------------------------------------------------------------------ 3. robots never see truth
+
+
+def test_no_robot_subscribes_to_truth(procs, endpoint, session, run_name):
+    run, ep = run_name, endpoint
+    watch = ClockWatch()
+    sub_clock = session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock)
+    truth_pub = session.declare_publisher(P.key_world(run, "truth"))
+    sense_pub = session.declare_publisher(P.key_robot(run, 0, "sense"))  # control: agent 0 listens here
+    procs.start("world", *world_args(run, ep, "--robots", "3", "--duration", "60", "--clock", "lockstep"))
+    for i in range(2):
+        procs.start(f"agent{i}", *agent_args(run, ep, "--id", str(i)))
+    wait_for(lambda: alive_robots(session, run) >= {0, 1}, JOIN_TIMEOUT_S, "agents 0 and 1 to join")
+    wait_for(lambda: sense_pub.matching_status.matching, MATCH_TIMEOUT_S,
+             "agent 0's sense subscription to be visible (control: agents' subscriptions do reach us)")
+
+    def never_matches(phase: str) -> None:
+        t_end = time.monotonic() + NO_MATCH_OBSERVE_S
+        while time.monotonic() < t_end:
+            assert not truth_pub.matching_status.matching, f"someone subscribes to truth ({phase})"
+            time.sleep(0.05)
+
+    never_matches("agents joined, world waiting")
+    procs.start("agent2", *agent_args(run, ep, "--id", "2"))
+    c = watch.wait_until(lambda c: c.state == "running" and c.k > 10, RUN_TIMEOUT_S, "the run to start")
+    never_matches("run in progress")
+    assert watch.latest().k > c.k and watch.latest().state == "running", "the run must still be going"
+
+    other = client_session(ep)  # positive control: a real subscriber is detected
+    try:
+        sub = other.declare_subscriber(P.key_world(run, "truth"), lambda sample: None)
+        wait_for(lambda: truth_pub.matching_status.matching, MATCH_TIMEOUT_S, "a truth subscriber to match")
+        sub.undeclare()
+        wait_for(lambda: not truth_pub.matching_status.matching, MATCH_TIMEOUT_S, "the match to go away")
+    finally:
+        other.close()
+    sub_clock.undeclare()
+
+
+# ------------------------------------------------------------------------------ 4. garbage
+
+
+def test_garbage_is_counted_and_dropped_and_the_run_stays_bit_for_bit(procs, endpoint, session, run_name):
+    run, ep = run_name, endpoint
+    duration, seed = 20.0, 5
+    rng = np.random.default_rng(GARBAGE_SEED)
+    collector, stats, watch = Collector(), StatsWatch(), ClockWatch()
+    subs = [
+        session.declare_subscriber(P.key_world(run, "truth"), collector.on_truth),
+        session.declare_subscriber(P.key_robot(run, "*", "estimate"), collector.on_estimate),
+        session.declare_subscriber(P.key_world(run, "stats"), stats.on_stats),
+        session.declare_subscriber(P.key_robot(run, "*", "stats"), stats.on_stats),
+        session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock),
+    ]
+    world = procs.start("world", *world_args(run, ep, "--robots", str(ROBOTS_HUNT), "--duration", str(duration),
+                                              "--seed", str(seed), "--clock", "lockstep"))
+    agents = {i: procs.start(f"agent{i}", *agent_args(run, ep, "--id", str(i))) for i in range(3)}
+    wait_for(lambda: alive_robots(session, run) == {0, 1, 2}, JOIN_TIMEOUT_S, "agents 0, 1, 2 to join")
+    assert watch.latest() is not None and watch.latest().state == "waiting"
+
+    def flood(key: str, payloads: list[bytes]) -> int:
+        pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK,
+                                        reliability=zenoh.Reliability.RELIABLE)
+        for data in payloads:
+            pub.put(data)
+        pub.undeclare()
+        return len(payloads)
+
+    sent_world = 0
+    for rid in (0, 1, 2, 3, 99, "x"):
+        for topic in ("actuate", "radio"):
+            as_robot = rid if isinstance(rid, int) else 0
+            payloads = garbage(topic, as_robot, rng, GARBAGE_PER_WORLD_KEY)
+            if rid in (99, "x"):  # valid messages, but from no robot of the run
+                payloads.append(P.encode(template(topic, as_robot)))
+            if rid == 0:
+                payloads.append(rng.bytes(OVERSIZE_BYTES))  # larger than the protocol accepts
+            sent_world += flood(P.key_robot(run, rid, topic), payloads)
+    sent_sense = {}
+    for rid in agents:
+        payloads = garbage("sense", rid, rng, GARBAGE_PER_SENSE_KEY)
+        if rid == 0:
+            payloads.append(rng.bytes(OVERSIZE_BYTES))
+        sent_sense[rid] = flood(P.key_robot(run, rid, "sense"), payloads)
+    sent_clock = flood(P.key_world(run, "clock"), garbage("clock", 0, rng, GARBAGE_CLOCK))
+    join_payloads = garbage("join", 0, rng, 0) + [None]
+    join_errors = 0
+    for data in join_payloads:
+        replies = list(session.get(P.key_world(run, "join"), payload=data, timeout=5.0))
+        join_errors += sum(1 for r in replies if r.err is not None and b"malformed" in r.err.payload.to_bytes())
+        assert all(r.ok is None for r in replies), "a garbage join request was accepted"
+    sent_join = len(join_payloads)
+    total = sent_world + sum(sent_sense.values()) + sent_clock + sent_join
+    assert total >= 3000
+    assert join_errors == sent_join, (join_errors, sent_join)
+    time.sleep(FLOOD_SETTLE_S)
+    assert world.poll() is None and all(p.poll() is None for p in agents.values()), "a process died of garbage"
+    assert alive_robots(session, run) == {0, 1, 2}
+
+    agents[3] = procs.start("agent3", *agent_args(run, ep, "--id", "3"))
+    assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
+    for rid, p in agents.items():
+        assert p.wait(EXIT_TIMEOUT_S) == 0, f"agent {rid}: {p.stderr()[-2000:]}"
+    no_traceback(world, *agents.values())
+    keys = [P.key_world(run, "stats")] + [P.key_robot(run, i, "stats") for i in agents]
+    wait_for(lambda: all(stats.get(k) for k in keys), EXIT_TIMEOUT_S, "the final stats of the world and agents")
+    for s in subs:
+        s.undeclare()
+
+    w = stats.get(P.key_world(run, "stats"))
+    got = {i: stats.get(P.key_robot(run, i, "stats")).rejected for i in agents}
+    print(f"\n[garbage] sent {total}: world keys {sent_world}, join {sent_join}, sense {sent_sense}, clock "
+          f"{sent_clock}; world stats {w}; agents rejected {got}")
+    # malformed join requests count as rejected too (world/node.py WorldNode._on_join)
+    assert w.rejected == sent_world + sent_join, (
+        f"world rejected {w.rejected} != {sent_world} actuate/radio + {sent_join} join garbage")
+    assert w.late == 0 and w.rejected_commands == 0, w
+    want = {i: sent_sense[i] + sent_clock for i in sent_sense} | {3: 0}
+    assert got == want, "agent rejected = garbage on its sense key + garbage on the clock"
+
+    sc = load_scenario("hunt", sets=[], robots=None, duration=duration, seed=seed)
+    ref = sim_run(sc)
+    log = runlog_from_messages(sc, "lockstep", collector.truth, collector.estimates)
+    assert sorted(collector.truth) == list(range(sc.run.steps + 1))
+    for name in ("robots", "target", "u", "tau", "force", "est_rel", "est_target", "est_force"):
+        a, b = getattr(log, name), getattr(ref, name)
+        assert a.shape == b.shape and np.array_equal(a, b, equal_nan=True), f"{name} differs from hunt sim"
+
+
+# ------------------------------------------------------------------ 5. agents that cannot join
+
+
+def test_agent_without_a_world_exits_3_naming_the_join_key(procs, endpoint, run_name):
+    t0 = time.monotonic()
+    agent = procs.start("agent", *agent_args(run_name, endpoint, "--join-timeout-s", str(NO_WORLD_JOIN_TIMEOUT_S)))
+    rc = agent.wait(EXIT_TIMEOUT_S)
+    elapsed = time.monotonic() - t0
+    err = agent.stderr()
+    print(f"\n[no world] exit {rc} after {elapsed:.2f} s wall")
+    assert rc == 3, err
+    assert elapsed <= NO_WORLD_EXIT_MAX_S, f"took {elapsed:.2f} s"
+    assert "waiting for the world" in err, err
+    error_lines = [ln for ln in err.splitlines() if "error:" in ln]
+    assert len(error_lines) == 1 and P.key_world(run_name, "join") in error_lines[0], err
+    no_traceback(agent)
+
+
+def test_agent_asking_for_an_id_in_use_is_refused(procs, endpoint, session, run_name):
+    run, ep = run_name, endpoint
+    procs.start("world", *world_args(run, ep, "--robots", "2", "--duration", "10"))
+    first = procs.start("agent0", *agent_args(run, ep, "--id", "0"))
+    wait_for(lambda: alive_robots(session, run) == {0}, JOIN_TIMEOUT_S, "agent 0 to join")
+    second = procs.start("agent0-again", *agent_args(run, ep, "--id", "0"))
+    rc = second.wait(EXIT_TIMEOUT_S)
+    err = second.stderr()
+    assert rc == 4, err
+    assert re.search(r"error:.*\bid 0\b", err), err
+    no_traceback(second)
+    assert first.poll() is None and alive_robots(session, run) == {0}, "the refused agent disturbed robot 0"
+
+
+# --------------------------------------------------------------- 6. hunt up leaves nothing
+
+
+def start_up_and_collect_children(procs: Procs, run: str, *args: str):
+    up = procs.start("up", "up", "hunt", "--run", run, *args)
+    kids: dict[int, int] = {}
+
+    def started() -> bool:
+        kids.update(children_of(up.pid))
+        procs.adopt(kids)  # the cleanup ends them too if hunt up did not
+        assert up.poll() is None, f"hunt up exited early: {up.stderr()[-2000:]}"
+        return "starting" in up.stderr() and len(kids) >= CHILDREN_OF_UP
+
+    wait_for(started, UP_STARTED_TIMEOUT_S, "hunt up to start its run")
+    kids.update(children_of(up.pid))
+    return up, kids
+
+
+def assert_all_gone(kids: dict[int, int], up) -> None:
+    left = [(pid, proc_cmdline(pid)) for pid, start in kids.items() if alive(pid, start)]
+    assert not left, f"hunt up left processes behind: {left}\n{up.stderr()[-2000:]}"
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_hunt_up_ends_every_child_on_a_signal(procs, run_name, signum):
+    up, kids = start_up_and_collect_children(procs, run_name, "--duration", "60", "--clock", "realtime",
+                                             "--rate", "4")
+    assert len(kids) == CHILDREN_OF_UP, [proc_cmdline(p) for p in kids]
+    t0 = time.monotonic()
+    up.signal(signum)
+    rc = up.wait(UP_EXIT_MAX_S)
+    print(f"\n[hunt up {signal.Signals(signum).name}] exit {rc} after {time.monotonic() - t0:.2f} s")
+    assert rc == 128 + signum, up.stderr()[-2000:]
+    assert_all_gone(kids, up)
+    no_traceback(up)
+
+
+def test_hunt_up_ends_when_a_child_dies(procs, run_name):
+    up, kids = start_up_and_collect_children(procs, run_name, "--duration", "60", "--clock", "realtime",
+                                             "--rate", "4")
+    worlds = [pid for pid in kids if "world" in proc_cmdline(pid)]
+    assert len(worlds) == 1, [proc_cmdline(p) for p in kids]
+    t0 = time.monotonic()
+    os.kill(worlds[0], signal.SIGKILL)
+    rc = up.wait(UP_EXIT_MAX_S)
+    print(f"\n[hunt up, world killed] exit {rc} after {time.monotonic() - t0:.2f} s")
+    assert rc != 0
+    assert_all_gone(kids, up)
+    assert "world exited with status -9" in up.stderr(), up.stderr()[-2000:]
+
+
+# ----------------------------------------------------------------------- 7. realtime smoke
+
+
+def test_realtime_clock_smoke(procs, run_name):
+    t0 = time.monotonic()
+    up = procs.start("up", "up", "hunt", "--no-record", "--run", run_name, "--duration", "10", "--clock", "realtime",
+                     "--rate", "2", "--json")
+    assert up.wait(RUN_TIMEOUT_S) == 0, up.stderr()[-3000:]
+    summary = json_line(up.stdout())
+    print(f"\n[realtime] {time.monotonic() - t0:.2f} s wall, messages {summary['messages']}, "
+          f"wall_s {summary['wall_s']:.2f}")
+    assert summary["clock"] == "realtime"
+    assert summary["steps"] == 200
+    assert isinstance(summary["messages"]["late"], int), summary["messages"]
+    no_traceback(up)
+
+
+# ------------------------------------------------------- known gaps (currently failing)
+
+
+@pytest.mark.parametrize(("seed", "duration"), [LOCKSTEP_CASES[0]], ids=["seed3-30s"])
+def test_lockstep_membership_events_equal_in_process(lockstep_runs, seed, duration):
+    r = lockstep_runs(seed, duration)
+    up, sim = json_line(r["up"].stdout()), json_line(r["sim"].stdout())
+    assert up["membership_events"] == sim["membership_events"], (
+        "membership_events differ: `hunt sim` must list the initial joins at t = 0 as `hunt up` does; "
+        f"up {up['membership_events']} vs sim {sim['membership_events']}"
+    )
+
+
+def test_agent_without_a_router_exits_with_a_clear_error(procs, run_name):
+    ep = loopback_endpoint()  # nobody listens there
+    agent = procs.start("agent", *agent_args(run_name, ep, "--join-timeout-s", str(NO_WORLD_JOIN_TIMEOUT_S)))
+    rc = agent.wait(EXIT_TIMEOUT_S)
+    err = agent.stderr()
+    print(f"\n[no router] exit {rc}; stderr: {err.strip()[-300:]!r}")
+    assert rc != 0
+    assert "Traceback" not in err, f"a traceback instead of a clear error:\n{err}"
+    assert any("error:" in ln and ep in ln for ln in err.splitlines()), err

@@ -1,0 +1,105 @@
+"""`hunt report`, `hunt plot` and `hunt mcap recover`: everything computed from a recording.
+
+`load_run` rebuilds the Truth, Estimate and Stats messages from the JSON raw channels (each
+validated by protocol.decode, null -> NaN where the protocol allows NaN), the scenario from
+the "huntswarm" metadata, and the RunLog with tools.launcher.runlog_from_messages, the
+function `hunt up` uses: `hunt report` then prints through the same code as `hunt sim` and
+`hunt up` (tools.cli._finish), so a run and its recording give the same numbers. What only
+the process knew (start-up time) is absent; wall_s is the world's tick-loop time from its
+final Stats, as `hunt up` reports it.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from agent import protocol as P
+from agent.params import Scenario
+from tools import mcap_io as M
+from tools.launcher import runlog_from_messages
+from tools.runlog import RunLog
+
+
+@dataclass
+class RunData:
+    scenario: Scenario
+    clock: str
+    log: RunLog
+    wall_s: float
+    extra: dict  # summary keys beyond summarize(): messages, recording
+    ticks: int  # truth messages found
+    truncated_run: bool  # the run did not reach its last tick in this file
+
+
+def _wanted(run: str, topic: str, schema: str) -> bool:
+    if schema == "hunt.Truth":
+        return topic == P.key_world(run, "truth")
+    if schema == "hunt.Stats":
+        return topic == P.key_world(run, "stats")
+    if schema == "hunt.Estimate":
+        return topic.startswith(f"{P.key_root(run)}/robot/") and topic.endswith("/estimate")
+    return False
+
+
+def load_run(path: str) -> RunData:
+    """The run held by the recording at `path`. Raises mcap_io.RecordingError (one line)."""
+    with M.open_recording(path) as rec:
+        sc = rec.scenario()
+        run = rec.run
+        topics = sorted({t for t, s in rec.channels() if _wanted(run, t, s)})
+        truth: dict[int, P.Truth] = {}
+        estimates: dict[tuple[int, int], P.Estimate] = {}
+        stats: P.Stats | None = None
+        span_ns: list[int] = []  # [first, last] log_time of a truth message
+        for m in rec.messages(topics) if topics else ():
+            try:
+                msg = M.message_from_json(m.schema, m.data, m.sequence, m.publish_time)
+            except P.ProtocolError as exc:
+                raise M.RecordingError(f"{path}: a message on {m.topic} is not a valid {m.schema}: {exc}") from None
+            if isinstance(msg, P.Truth):
+                truth[msg.k] = msg
+                span_ns[:] = [span_ns[0] if span_ns else m.log_time, m.log_time]
+            elif isinstance(msg, P.Estimate):
+                if P.robot_from_key(m.topic) == msg.robot:
+                    estimates[(msg.k, msg.robot)] = msg
+            elif isinstance(msg, P.Stats):
+                stats = msg
+        clock = rec.clock
+    if not truth:
+        raise M.RecordingError(f"{path} holds no truth messages of run '{run}' (nothing to report)")
+    log = runlog_from_messages(sc, clock, truth, estimates)
+    if stats is not None:
+        messages = {"rejected": stats.rejected, "late": stats.late,
+                    "latency_ms": {"p50": stats.latency_p50_ms, "p99": stats.latency_p99_ms}}
+    else:
+        messages = {"rejected": None, "late": None}
+    if stats is not None and math.isfinite(stats.wall_s):
+        wall_s = stats.wall_s
+    else:  # no final Stats (the world was killed): the span of the truth messages received
+        wall_s = (span_ns[1] - span_ns[0]) / 1e9
+    steps = sc.run.steps
+    return RunData(scenario=sc, clock=clock, log=log, wall_s=wall_s,
+                   extra={"messages": messages, "recording": str(path)}, ticks=len(truth),
+                   truncated_run=max(truth) < steps)
+
+
+def warn_partial(data: RunData, path: str, prog: str = "hunt") -> None:
+    if data.truncated_run or data.ticks < data.scenario.run.steps + 1:
+        print(f"{prog}: warning: {path} holds truth for {data.ticks} of {data.scenario.run.steps + 1} ticks "
+              "(the run did not finish while recording)", file=sys.stderr)
+
+
+def plot(path: str, out_dir: str, animate: bool = False) -> list[Path]:
+    """The figures of `hunt sim --plots` (and with `animate` the GIF) from a recording."""
+    from tools import plots
+
+    data = load_run(path)
+    warn_partial(data, path)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    written = list(plots.write_figures(data.log, out_dir))
+    if animate:
+        written.append(plots.animate(data.log, Path(out_dir) / "run.gif"))
+    return written
