@@ -34,7 +34,7 @@ EXIT_WORLD_LOST = 1
 EXIT_NO_WORLD = 3
 EXIT_REFUSED = 4
 
-_SENSE, _CLOCK, _WORLD_GONE, _STOP = "sense", "clock", "world_gone", "stop"
+_CLOCK, _WORLD_GONE = "clock", "world_gone"
 
 
 _LOG_SINK: list = []  # (session, run) once the session is open: log lines also go to zenoh
@@ -64,10 +64,24 @@ class AgentNode:
         self.seq = 0
         self.last_k = -1
         self.stop = threading.Event()
+        self.lock = threading.Lock()
+        self.step = None  # set once joined: bytes -> None
+        self.last_msg = time.monotonic()
 
-    # zenoh callbacks run on zenoh's threads: they only enqueue
+    def reject(self) -> None:
+        with self.lock:
+            self.rejected += 1
+
+    # zenoh callbacks run on zenoh's threads. The sense callback does the robot's work right
+    # there (decode, Brain.step, publish): one thread hop less per tick than a queue; zenoh
+    # calls one subscriber's callback sequentially, the lock makes that explicit.
     def _on_sense(self, sample) -> None:
-        self.inbox.put((_SENSE, str(sample.key_expr), sample.payload.to_bytes()))
+        step = self.step
+        if step is None:
+            return
+        with self.lock:
+            self.last_msg = time.monotonic()
+            step(sample.payload.to_bytes())
 
     def _on_clock(self, sample) -> None:
         self.inbox.put((_CLOCK, "", sample.payload.to_bytes()))
@@ -139,45 +153,47 @@ class AgentNode:
         pub_radio = session.declare_publisher(P.key_robot(run, self.robot, "radio"), congestion_control=block)
         pub_est = session.declare_publisher(P.key_robot(run, self.robot, "estimate"), congestion_control=block)
         my_key = P.key_robot(run, self.robot, "sense")
+
+        def step(data: bytes) -> None:  # runs on zenoh's thread, under self.lock
+            try:
+                sense, _, _ = P.decode(data, P.Sense)
+            except P.ProtocolError:
+                self.rejected += 1
+                return
+            if sense.robot != self.robot or sense.k <= self.last_k:
+                self.rejected += 1
+                return
+            self.last_k = sense.k
+            act, radio, est = brain.step(sense)
+            now = time.time_ns()
+            self.seq += 1
+            pub_act.put(P.encode(act, self.seq, now))
+            pub_radio.put(P.encode(radio, self.seq, now))
+            pub_est.put(P.encode(est, self.seq, now))
+
+        self.step = step
         # subscribe before the token: the world sends the first sense only after seeing it
         subs.append(session.declare_subscriber(my_key, self._on_sense))
         token = session.liveliness().declare_token(P.key_alive(run, self.robot))
         log(self.robot, f"joined run '{run}' as robot {self.robot} ({reply.clock} clock)")
-        last_msg = time.monotonic()
+        self.last_msg = time.monotonic()
         status = EXIT_OK
         try:
             while not self.stop.is_set():
                 try:
                     kind, key, data = self.inbox.get(timeout=0.5)
                 except queue.Empty:
-                    if time.monotonic() - last_msg > self.world_timeout_s:
+                    if time.monotonic() - self.last_msg > self.world_timeout_s:
                         log(self.robot, f"error: nothing from the world for {self.world_timeout_s:g} s; exiting")
                         status = EXIT_WORLD_LOST
                         break
                     continue
-                if kind == _SENSE:
-                    last_msg = time.monotonic()
-                    try:
-                        sense, _, _ = P.decode(data, P.Sense)
-                    except P.ProtocolError:
-                        self.rejected += 1
-                        continue
-                    if sense.robot != self.robot or sense.k <= self.last_k:
-                        self.rejected += 1
-                        continue
-                    self.last_k = sense.k
-                    act, radio, est = brain.step(sense)
-                    now = time.time_ns()
-                    self.seq += 1
-                    pub_act.put(P.encode(act, self.seq, now))
-                    pub_radio.put(P.encode(radio, self.seq, now))
-                    pub_est.put(P.encode(est, self.seq, now))
-                elif kind == _CLOCK:
-                    last_msg = time.monotonic()
+                if kind == _CLOCK:
+                    self.last_msg = time.monotonic()
                     try:
                         clock, _, _ = P.decode(data, P.Clock)
                     except P.ProtocolError:
-                        self.rejected += 1
+                        self.reject()
                         continue
                     if clock.state == "done":
                         log(self.robot, f"run '{run}' is done at t = {clock.t_s:g} s")
@@ -187,6 +203,7 @@ class AgentNode:
                     status = EXIT_WORLD_LOST
                     break
         finally:
+            self.step = None
             # final counts on hunt/<run>/robot/<id>/stats (tests and the recorder read them)
             stats = P.Stats(self.rejected, 0, brain.nonfinite_commands, math.nan, math.nan, math.nan, self.last_k + 1)
             session.put(P.key_robot(run, self.robot, "stats"), P.encode(stats, self.seq + 1, time.time_ns()))

@@ -282,6 +282,7 @@ class WorldNode:
             steps = sc.run.steps
             dt = sc.run.dt_s
             period = dt / self.rate if self.clock == "realtime" else None
+            clock_every = max(1, round(1.0 / dt))  # the clock once per simulated second
             t0_wall = time.monotonic()
             log(f"run '{run}': starting, {steps} ticks of {dt:g} s")
             for k in range(steps + 1):
@@ -304,7 +305,8 @@ class WorldNode:
                 self.seq += 1
                 for rid in live:
                     sense_pubs[rid].put(P.encode(senses[rid], self.seq, now_ns))
-                pub_clock.put(P.encode(P.Clock(k, w.t, "running", tuple(live)), self.seq, now_ns))
+                if k % clock_every == 0 or events:  # sense carries k and t every tick
+                    pub_clock.put(P.encode(P.Clock(k, w.t, "running", tuple(live)), self.seq, now_ns))
                 if self.clock == "lockstep":
                     until = sent_at + self.deadline_s
                 else:
