@@ -57,7 +57,8 @@ class Brain:
             return self.own_velocity(sense.theta, sense.v, sense.phi), (0.0, 0.0)
         rp = self.sc.robot
         v = float(p.v)
-        a, _, _, cp = self._coef[1] if self._coef is not None and self._coef[0] is p else self._coefficients(p)
+        cached = self._coef is not None and self._coef[0] is p  # computed last tick
+        a, _, _, cp = self._coef[1] if cached else self._coefficients(p)
         tau1, tau2 = float(sense.tau_prev[0]), float(sense.tau_prev[1])
         x_dd, y_dd, _, _ = model._rates_a(a, cp, v, tau1, tau2, rp.m, rp.d)
         return (v * a[0], v * a[1]), (x_dd, y_dd)  # Eqs 4-5: v (a1, a2)
@@ -70,7 +71,9 @@ class Brain:
         a, ct, st, _ = self._coefficients(sense)
         own_vel = (sense.v * a[0], sense.v * a[1])  # = self.own_velocity(theta, v, Phi), Eqs 4-5
         have_z = sense.camera is not None and sense.tracer is not None
-        z = _target_z_list(sense.camera[0], sense.camera[1], sense.tracer[0], sense.tracer[1]) if have_z else None
+        z = None
+        if have_z:  # Eqs 74, 77 (target_z)
+            z = _target_z_list(sense.camera[0], sense.camera[1], sense.tracer[0], sense.tracer[1])
 
         # target: predict to t_k (Eqs 94-96); its update with camera + tracer of t_k is
         # handed to the bank, which runs it together with its own (independent filters)
@@ -81,7 +84,7 @@ class Brain:
                 target_update = (self.target, z)
 
         # teammates: update with tick k-1 receptions, predict to t_k (Eqs 69-71)
-        self.bank._step(t_prev, list(sense.receptions), vel_prev, acc_prev, target_update)
+        self.bank._step(t_prev, sense.receptions, vel_prev, acc_prev, target_update)
 
         if self.target.x is None:
             if not have_z:
@@ -110,7 +113,8 @@ class Brain:
         h = c.horizon_s if c.steering_law == "smooth" else self.dt
         q_d_d = (base[0] + q_dd_d[0] * h, base[1] + q_dd_d[1] * h)
         self.q_d_d = q_d_d
-        u1, u2, info = control._torques_a(sense.v, sense.phi, q_d_d, q_dd_d, c, rp, a, ct, st)  # = control.torques
+        # control.torques with the coefficients computed above
+        u1, u2, info = control._torques_a(sense.v, sense.phi, q_d_d, q_dd_d, c, rp, a, ct, st)
         if not (math.isfinite(u1) and math.isfinite(u2)):
             self.nonfinite_commands += 1
             u1, u2 = 0.0, 0.0

@@ -25,6 +25,15 @@ t_{k-1}) arrive with the sense message of tick k: the teammate filter updates wi
 then predicts to t_k with the sender's applied torque: exactly the predictor of Eq 71.
 The target filter predicts to t_k and updates with the camera and tracer of t_k.
 Stateless math is kept in functions next to the classes (STYLE.md 3).
+
+Speed (the in-process run steps this code for every robot every tick): a robot has a
+handful of filters, so numpy's cost is per call, not per element. Hence the per-filter
+terms (z_hat, Theta, R_2, f, df/dX) are evaluated on Python floats by the same formula
+functions the batched public functions use (`_teammate_terms`, agent.model's `_rates_a`,
+`_jacobian_a`) and written into reused buffers with one call (`_Pack`); on a tick where
+every teammate is heard, TeammateBank runs the update, the prediction and the target
+filter's update as one stack (`_update_predict`, `_gain`, `_joseph_predict`). Same
+equations as `ekf_update` / `ekf_predict`; only the floating-point rounding differs.
 """
 
 from __future__ import annotations
@@ -74,7 +83,7 @@ def _inv(S: np.ndarray) -> np.ndarray:
         if S_inv.ndim == 2:
             if math.isfinite(S_inv[0, 0]):
                 return S_inv
-        elif all(map(math.isfinite, S_inv[..., 0, 0].ravel().tolist())):
+        elif all(map(math.isfinite, S_inv.reshape(-1, S.shape[-1] ** 2)[:, 0].tolist())):
             return S_inv
     return np.linalg.inv(S)
 
@@ -195,7 +204,7 @@ def _relative_fx_and_F_values(x_rows, tau_rows, own_acc, r: RobotParams, dt: flo
     x_rows: M lists of 8 floats, tau_rows: M pairs. Returns, filter after filter, the 8
     values of `relative_fx` and the ten entries of F = I + df/dX dt (as
     `_I8 + model.jacobian(x, tau) * dt`) at model._JACOBIAN_ENTRIES: the varying values
-    of the `_predict_layout` pack (the rest of F is _F_base(dt)).
+    of TeammateBank's "predict" _Pack (the rest of F is _F_base(dt)).
     """
     m, d, k1 = model._constants(r)
     ax, ay = own_acc[0], own_acc[1]
@@ -203,8 +212,11 @@ def _relative_fx_and_F_values(x_rows, tau_rows, own_acc, r: RobotParams, dt: flo
     coefficients, rates, jacobian = model._coefficients_cs, model._rates_a, model._jacobian_a
     out: list[float] = []
     for (_, x_dot, _, y_dot, theta, theta_dot, v, phi), (tau1, tau2) in zip(x_rows, tau_rows):
-        cp, sp = cos(phi), sin(phi)
-        a = coefficients(cos(theta), sin(theta), cp, sp, d, k1)
+        try:
+            ct, st, cp, sp = cos(theta), sin(theta), cos(phi), sin(phi)
+        except ValueError:  # an infinite angle: NaN, as numpy gives
+            ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
+        a = coefficients(ct, st, cp, sp, d, k1)
         x_dd, y_dd, th_dd, v_dot = rates(a, cp, v, tau1, tau2, m, d)
         j14, j16, j17, j34, j36, j37, j56, j57, j66, j67 = jacobian(a, cp, sp, v, tau1, tau2, m, d, k1)
         out += (
@@ -215,7 +227,6 @@ def _relative_fx_and_F_values(x_rows, tau_rows, own_acc, r: RobotParams, dt: flo
     return out
 
 
-assert model._JACOBIAN_ENTRIES[8] == (6, 6)  # the one entry on the diagonal (see above)
 _F_BASE: dict[float, np.ndarray] = {}
 
 
@@ -278,12 +289,15 @@ def _joseph_predict(P, K, H, R, F, Q, C, W):
     With C = [I - K H | K] (..., n, n + m) and W = blockdiag(P, R) (..., n + m, n + m) the
     bracket is C W C', so the whole is G W G' + Q with G = F C. C and W are buffers the
     caller owns (W zero outside its two blocks); F = I and Q = 0 give the update alone.
+    C, W may also be given as (array, left block view, right block view).
     """
     n = P.shape[-1]
-    np.subtract(_eye(n), K @ H, out=C[..., :n])
-    C[..., n:] = K
-    W[..., :n, :n] = P
-    W[..., n:, n:] = R
+    C, C_A, C_K = C if isinstance(C, tuple) else (C, C[..., :n], C[..., n:])
+    W, W_P, W_R = W if isinstance(W, tuple) else (W, W[..., :n, :n], W[..., n:, n:])
+    np.subtract(_eye(n), K @ H, out=C_A)
+    C_K[...] = K
+    W_P[...] = P
+    W_R[...] = R
     G = F @ C
     return G @ W @ G.swapaxes(-1, -2) + Q
 
@@ -334,10 +348,10 @@ class _Pack:
     def __init__(self, parts, M: int | None):
         lead = () if M is None else (M,)
         M = 1 if M is None else M
-        per_slot = [
-            (name, base if isinstance(base, list) else [base] * M, varying if isinstance(varying, list) else [varying] * M)
-            for name, base, varying in parts
-        ]
+        def each(v):
+            return v if isinstance(v, list) else [v] * M
+
+        per_slot = [(name, each(base), each(varying)) for name, base, varying in parts]
         size = sum(M * bases[0].size for _, bases, _ in per_slot)
         self.buf = np.empty(size)
         self.views: dict[str, np.ndarray] = {}
@@ -370,8 +384,10 @@ class TeammateBank:
         self.Q = teammate_Q(est, dt)
         self.nis = np.zeros(0)
         # R_2^ij without its position block (Eq 58): the payload noise, constant
-        self._R2_payload = np.diag([0.0, 0.0, sensors.sigma_theta**2, sensors.sigma_v**2, sensors.sigma_phi**2])
+        s = sensors
+        self._R2_payload = np.diag([0.0, 0.0, s.sigma_theta**2, s.sigma_v**2, s.sigma_phi**2])
         self._packs: dict[str, tuple] = {}  # see _pack
+        self._fused = None  # (key, buffers) of _update_predict, see _fused_buffers
 
     def _init_filter(self, rec: Reception, own_vel_prev) -> tuple[np.ndarray, np.ndarray]:
         """Start a filter from one reception: invert Eq 43 for range, payload for the rest."""
@@ -409,11 +425,18 @@ class TeammateBank:
 
     def _step(self, t_prev: float, receptions, own_vel_prev, own_acc_prev, target_update) -> None:
         """`step`, and with target_update = (target, z) also `target.update(z)` (a
-        TargetFilter already predicted to t_k): when every teammate filter is updated, the
+        TargetFilter already predicted to t_k): when every teammate filter is heard, the
         target's update rides in the same stack (zero-padded to 8 states and 5 outputs, see
-        _TARGET_PADDED), one set of numpy calls for both. The filters are independent, so
-        this is the same math as the two updates one after the other (Eqs 69-71, 94-96).
+        _TARGET_H_PADDED), one set of numpy calls for all. The filters are independent, so
+        this is the same math as the updates one after the other (Eqs 69-71, 94-96).
         """
+        if receptions and [rec.sender for rec in receptions] == self.ids:
+            # the usual tick: one packet from every filter's teammate, in order, none new
+            # (so none stale either): update, target update and predict in one stack
+            zs = [_teammate_z_list(r.rss, r.psi, r.theta, r.v, r.phi) for r in receptions]
+            self._update_predict(zs, [(r.tau1, r.tau2) for r in receptions], own_acc_prev, target_update)
+            self.last_heard[:] = t_prev
+            return
         if receptions:
             index = {j: n for n, j in enumerate(self.ids)}
             upd_rows, upd_z, upd_tau = [], [], []
@@ -430,16 +453,7 @@ class TeammateBank:
                 # every filter heard once, in order (the usual tick): no gather / scatter
                 whole = upd_rows == list(range(len(self.ids)))
                 rows = slice(None) if whole else np.array(upd_rows)
-                if whole and not new:
-                    # the usual tick: every filter heard, none new, so none stale either
-                    self._update_predict(upd_z, upd_tau, own_acc_prev, target_update)
-                    self.last_heard[:] = t_prev
-                    return
-                if whole and target_update is not None:
-                    self._update_with_target(upd_z, *target_update)
-                    target_update = None
-                    self.tau = np.array(upd_tau, dtype=float)
-                elif whole:
+                if whole:
                     y, H, Rm = self._measurement(self.x, upd_z)
                     self.x, self.P, _, _ = _ekf_update_inv(self.x, self.P, y, H, Rm)
                     self.tau = np.array(upd_tau, dtype=float)
@@ -459,7 +473,8 @@ class TeammateBank:
         self._drop_stale(t_prev)
         if self.ids:
             # relative_fx and F = I + model.jacobian(x, tau) dt (Eqs 61, 66, 67) per filter
-            values = _relative_fx_and_F_values(self.x.tolist(), self.tau.tolist(), own_acc_prev, self.r, self.dt)
+            x, tau = self.x.tolist(), self.tau.tolist()
+            values = _relative_fx_and_F_values(x, tau, own_acc_prev, self.r, self.dt)
             v = self._pack("predict", len(self.ids)).fill(values)
             self.x, self.P = ekf_predict(self.x, self.P, v["fx"], v["F"], self.Q, self.dt)
 
@@ -484,7 +499,7 @@ class TeammateBank:
                 parts = [
                     ("y", [np.zeros(5)] * (M + 1), [None] * M + [(0, 1, 2, 3)]),
                     ("H", [_H_BASE] * M + [_TARGET_H_PADDED], [_H_FLAT] * M + [()]),
-                    ("R", [self._R2_payload] * M + [_target_R_padded(self.s)], [_R_FLAT] * M + [(0, 1, 5, 6)]),
+                    ("R", [self._R2_payload] * M + [_target_R_padded(self.s)], [_R_FLAT] * M + [_R_FLAT]),
                 ]
                 pack = (key, _Pack(parts, M + 1))
             self._packs[kind] = pack
@@ -496,25 +511,26 @@ class TeammateBank:
         target_update = (target, z), target.update(z) rides in the same stack as an extra,
         zero-padded filter with F = I and Q = 0 (see _TARGET_H_PADDED)."""
         M = len(zs)
+        n = M if target_update is None else M + 1
+        key = (M, n, self.dt)
+        if self._fused is None or self._fused[0] != key:
+            self._fused = (key, self._fused_buffers(M, n))
+        u_pack, p_pack, C, W, Q, x, P = self._fused[1]
         values = self._measurement_values(self.x, zs)
         if target_update is None:
-            n, kind = M, "update"
             x, P = self.x, self.P
         else:
             target, z = target_update
-            n, kind = M + 1, "update+target"
             values += target._update_values(z)
-            x, P = self._stacks(M)
-            x[:M] = self.x
+            x[:M] = self.x  # x, P: the zero-padded stack buffers
             P[:M] = self.P
             x[M, :4] = target.x
             P[M, :4, :4] = target.P
-        u = self._pack(kind, M).fill(values)
+        u = u_pack.fill(values)
         x_post, K, S_inv = _gain(x, P, u["y"], u["H"], u["R"])
         # F at the posterior (Eqs 61, 66, 67) with the senders' torques
         values = _relative_fx_and_F_values(x_post[:M].tolist(), taus, own_acc_prev, self.r, self.dt)
-        p = self._pack("predict" if n == M else "predict+target", M).fill(values)
-        C, W, Q = self._joseph_buffers(M, n)
+        p = p_pack.fill(values)
         P_out = _joseph_predict(P, K, u["H"], u["R"], p["F"], Q, C, W)
         self.x = x_post[:M] + self.dt * p["fx"][:M]  # Eq 19, as ekf_predict
         self.P = P_out[:M]
@@ -522,40 +538,20 @@ class TeammateBank:
         if n > M:
             target._accept_update(x_post[M, :4], P_out[M, :4, :4], u["y"][M, :4], S_inv[M, :4, :4])
 
-    def _joseph_buffers(self, M: int, n: int):
-        """C (n, 8, 13), W (n, 13, 13) zero outside its blocks, Q (n, 8, 8): self.Q for
-        the M teammate filters, 0 for a target slot."""
-        key = (M, n)
-        got = self._packs.get("joseph")
-        if got is None or got[0] != key:
-            Q = np.zeros((n, 8, 8))
-            Q[:M] = self.Q
-            got = (key, (np.zeros((n, 8, 13)), np.zeros((n, 13, 13)), Q))
-            self._packs["joseph"] = got
-        return got[1]
-
-    def _update_with_target(self, zs: list, target: TargetFilter, z) -> None:
-        """Every teammate filter's update with zs, and target.update(z), in one stack."""
-        M = len(zs)
-        values = self._measurement_values(self.x, zs) + target._update_values(z)
-        v = self._pack("update+target", M).fill(values)
-        x, P = self._stacks(M)
-        x[:M] = self.x
-        P[:M] = self.P
-        x[M, :4] = target.x
-        P[M, :4, :4] = target.P
-        xs, Ps, _, S_inv = _ekf_update_inv(x, P, v["y"], v["H"], v["R"])
-        self.x, self.P = xs[:M], Ps[:M]
-        target._accept_update(xs[M, :4], Ps[M, :4, :4], v["y"][M, :4], S_inv[M, :4, :4])
-
-    def _stacks(self, M: int) -> tuple[np.ndarray, np.ndarray]:
-        """Zero (M + 1, 8) and (M + 1, 8, 8) inputs for _update_with_target; only [:M] and
-        the target's [M, :4(, :4)] are ever written, so the padding stays zero."""
-        got = self._packs.get("stacks")
-        if got is None or got[0] != M:
-            got = (M, (np.zeros((M + 1, 8)), np.zeros((M + 1, 8, 8))))
-            self._packs["stacks"] = got
-        return got[1]
+    def _fused_buffers(self, M: int, n: int):
+        """For _update_predict with M teammate filters (n = M + 1: and the target): the
+        update and predict packs, C (n, 8, 13), W (n, 13, 13) zero outside its blocks, Q
+        (n, 8, 8) (self.Q, then 0 for the target), and zero (n, 8), (n, 8, 8) stacks for x
+        and P of which only [:M] and the target's [M, :4(, :4)] are written."""
+        with_target = n > M
+        u_pack = self._pack("update+target" if with_target else "update", M)
+        p_pack = self._pack("predict+target" if with_target else "predict", M)
+        Q = np.zeros((n, 8, 8))
+        Q[:M] = self.Q
+        C, W = np.zeros((n, 8, 13)), np.zeros((n, 13, 13))
+        C = (C, C[..., :8], C[..., 8:])  # with the views _joseph_predict writes
+        W = (W, W[..., :8, :8], W[..., 8:, 8:])
+        return u_pack, p_pack, C, W, Q, np.zeros((n, 8)), np.zeros((n, 8, 8))
 
     def _measurement(self, xs: np.ndarray, zs: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(y, H, R) for the filters xs (M, 8) and measurements zs (M lists of 5): the
@@ -571,7 +567,11 @@ class TeammateBank:
         hyp, log = math.hypot, math.log
         values: list[float] = []
         for (rx, _, ry, _, theta, _, v, phi), z in zip(xs.tolist(), zs):
-            zx, zy, h00, h02, h12, r00, r01, r11 = _teammate_terms(rx, ry, s, hyp, log)
+            try:
+                zx, zy, h00, h02, h12, r00, r01, r11 = _teammate_terms(rx, ry, s, hyp, log)
+            except (ValueError, ZeroDivisionError):  # range 0: numpy's inf / NaN, as the batch
+                terms = _teammate_terms(np.float64(rx), np.float64(ry), s, np.hypot, np.log)
+                zx, zy, h00, h02, h12, r00, r01, r11 = (float(t) for t in terms)
             values += (z[0] - zx, z[1] - zy, _wrap_scalar(z[2] - theta), z[3] - v, z[4] - phi)
             values += (h00, h02, h02, h12, r00, r01, r01, r11)
         return values
@@ -618,12 +618,12 @@ def target_matrices(tp: TargetParams, dt: float, sigma_t: float):
 TARGET_H = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0], [1.0, 0, 0, 0], [0, 0, 1.0, 0]])  # Eq 81
 
 # The target's update zero-padded to a teammate filter's sizes (8 states, 5 outputs) for
-# TeammateBank._update_with_target: H and y padded with zeros and R with a unit variance,
-# so the padded output has zero gain and the padded states zero covariance and gain.
+# TeammateBank._update_predict: H and y padded with zeros and R with a unit variance, so the
+# padded output has zero gain and the padded states zero covariance and gain (exactly).
 _TARGET_H_PADDED = np.pad(TARGET_H, ((0, 1), (0, 4)))
 
 
-def _target_R_padded(s: SensorParams) -> np.ndarray:  # noqa: N802
+def _target_R_padded(s: SensorParams) -> np.ndarray:
     """target_R's constant part (tracer noise, Eq 82) padded with a unit fifth variance."""
     return np.diag([0.0, 0.0, s.sigma_tracer_x**2, s.sigma_tracer_y**2, 1.0])
 
@@ -665,18 +665,23 @@ def _target_z_list(cam_range, cam_bearing, tracer_x, tracer_y) -> list[float]:
 
 def escape_force_estimate(rel_target_pos, rel_team_pos) -> np.ndarray:
     """Eq 90 with r_hat_jt = r_hat_it - r_hat_ij. rel_target_pos (2,), rel_team_pos (M, 2)."""
-    tx, ty = (float(c) for c in rel_target_pos)
-    team = np.asarray(rel_team_pos, dtype=float).reshape(-1, 2).tolist()
-    return np.array(_escape_force_xy(tx, ty, team))
+    pts = np.vstack([np.asarray(rel_target_pos)[None, :], np.asarray(rel_target_pos) - rel_team_pos])
+    d2 = np.sum(pts * pts, axis=1)
+    return np.sum(pts / d2[:, None], axis=0)
 
 
 def _escape_force_xy(tx: float, ty: float, team) -> tuple[float, float]:
-    """Eq 90 on floats: r_hat_it = (tx, ty), team = rows (x_ij, y_ij, ...) of r_hat_ij."""
+    """`escape_force_estimate` on floats (the brain's per-tick path): r_hat_it = (tx, ty),
+    team = rows (x_ij, y_ij) of r_hat_ij. A zero distance gives NaN, as numpy's 0 / 0."""
     d2 = tx * tx + ty * ty
+    if d2 == 0.0:
+        return math.nan, math.nan
     fx, fy = tx / d2, ty / d2
     for row in team:
         px, py = tx - row[0], ty - row[1]  # r_hat_jt = r_hat_it - r_hat_ij
         d2 = px * px + py * py
+        if d2 == 0.0:
+            return math.nan, math.nan
         fx += px / d2
         fy += py / d2
     return fx, fy
@@ -688,6 +693,7 @@ class TargetFilter:
     def __init__(self, tp: TargetParams, sensors: SensorParams, est: EstimatorParams, dt: float):
         self.tp, self.s, self.dt = tp, sensors, dt
         self.phi, self.B, self.Q = target_matrices(tp, dt, est.target_sigma_t)
+        self._rows = (None, None, None, None)  # (phi, B, phi as lists, B as lists), see predict
         self.v0 = est.initial_velocity_sigma
         R_tracer = np.diag([0.0, 0.0, sensors.sigma_tracer_x**2, sensors.sigma_tracer_y**2])
         self._pack = _Pack([("y", np.zeros(4), None), ("R", R_tracer, (0, 1, 4, 5))], None)
@@ -711,17 +717,13 @@ class TargetFilter:
             (-tp.c_t / tp.m_t * own_vel_prev[1] - own_acc_prev[1]) * dt,
         )
         # the 4-vector on floats: fx = (phi_t x + B_t F_hat dt + corr - x) / dt
-        x = self.x.tolist()
-        f0, f1 = float(F_hat[0]), float(F_hat[1])
+        x0, x1, x2, x3 = x = self.x.tolist()
+        f0, f1 = F_hat.tolist() if isinstance(F_hat, np.ndarray) else map(float, F_hat)
+        if self._rows[0] is not self.phi or self._rows[1] is not self.B:
+            self._rows = (self.phi, self.B, self.phi.tolist(), self.B.tolist())
         fx = [
-            (
-                p[0] * x[0] + p[1] * x[1] + p[2] * x[2] + p[3] * x[3]
-                + (b[0] * f0 + b[1] * f1) * dt
-                + c
-                - xi
-            )
-            / dt
-            for p, b, c, xi in zip(self.phi.tolist(), self.B.tolist(), corr, x)
+            (p0 * x0 + p1 * x1 + p2 * x2 + p3 * x3 + (b0 * f0 + b1 * f1) * dt + c - xi) / dt
+            for (p0, p1, p2, p3), (b0, b1), c, xi in zip(self._rows[2], self._rows[3], corr, x)
         ]
         self.x, self.P = ekf_predict(self.x, self.P, np.array(fx), self.phi, self.Q, dt)
 

@@ -17,6 +17,12 @@ Input tau (2,) = [tau1, tau2] with tau1 = Phi_dot (Eq 7), tau2 = F1 (Eq 8)
 All functions accept arrays with leading batch axes: state (..., 8), tau (..., 2).
 `derivative` is Eq 17 exactly; `jacobian` is its analytic derivative df/dX (used in Eq 61).
 The world integrates with `rk4_step`; the EKF predicts with `euler_step` (Eq 19).
+
+The formulas live once, in private functions of plain arithmetic (`_coefficients_cs`,
+`_rates_a`, `_jacobian_a`, `_actuator_scalar`): the public functions evaluate them on numpy
+arrays, the per-robot hot paths (world RK4, the teammate filters, the brain's own motion)
+on Python floats with `math`, which for one state is many times cheaper than numpy's
+per-call overhead. They share cos/sin and a1..a7 between f and df/dX.
 """
 
 from __future__ import annotations
@@ -126,11 +132,6 @@ _JACOBIAN_FLAT = tuple(8 * r + c for r, c in _JACOBIAN_ENTRIES)
 def _constants(p: RobotParams) -> tuple[float, float, float]:
     """(m, d, k1) with k1 = I / (d m) (Eq 13)."""
     return p.m, p.d, p.inertia / (p.d * p.m)
-
-
-def _rates_scalar(theta: float, v: float, phi: float, tau1: float, tau2: float, m, d, k1):
-    """Single-state fast path of `_rates` on Python floats (math, no numpy)."""
-    return _rates(math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi), v, tau1, tau2, m, d, k1)
 
 
 def _velocity_scalar(theta: float, v: float, phi: float, d: float, k1: float):
@@ -301,8 +302,12 @@ def actuator_step(tau_prev, u_prev, u_now, dt: float, params: RobotParams | None
 
 
 def _clip_scalar(u: float, lim: float) -> float:
-    """Eq 37 on one float (NaN passes through, as with np.clip)."""
-    return -lim if u < -lim else (lim if u > lim else u)
+    """Eq 37 on one float; NaN passes through, as with np.clip (min/max would not)."""
+    if u < -lim:
+        return -lim
+    if u > lim:
+        return lim
+    return u
 
 
 def _actuator_scalar(tau_prev: float, u_prev: float, u_now: float, lim: float, dt: float, rho: float):

@@ -57,18 +57,19 @@ def machine(affinity_before: int | None) -> dict:
     }
 
 
-def bench(duration_s: float, repeat: int) -> list[float]:
-    """Wall times (s) of `repeat` in-process runs of the default hunt."""
+def bench(duration_s: float, repeat: int) -> tuple[list[float], list[float]]:
+    """Wall and CPU times (s) of `repeat` in-process runs of the default hunt."""
     from agent.params import RunParams, Scenario
     from tools.sim import run
 
     sc = Scenario(run=RunParams(duration_s=duration_s))
-    walls = []
+    walls, cpus = [], []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         run(sc)
         walls.append(time.perf_counter() - t0)
-    return walls
+        cpus.append(time.process_time() - c0)
+    return walls, cpus
 
 
 def main(argv=None) -> int:
@@ -85,7 +86,7 @@ def main(argv=None) -> int:
     affinity_before = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     pinning = "not pinned (--no-pin)" if args.no_pin else pin_to_one_core(0)
     info = machine(affinity_before)  # imports numpy after pinning
-    walls = bench(args.duration, args.repeat)
+    walls, cpus = bench(args.duration, args.repeat)
     best = min(walls)
     rtf = args.duration / best
     result = {
@@ -95,6 +96,7 @@ def main(argv=None) -> int:
         "pinning": pinning,
         "machine": info,
         "walls_s": walls,
+        "cpu_s": cpus,  # process CPU time of each run (less sensitive to other load)
         "best_wall_s": best,
         "real_time_factor": rtf,
         "target_real_time_factor": TARGET_RTF,
@@ -104,10 +106,12 @@ def main(argv=None) -> int:
     out = sys.stderr if args.json == "-" else sys.stdout
     print(f"in-process hunt: {args.duration:g} s simulated, best of {args.repeat}", file=out)
     print(f"  wall times   : {', '.join(f'{w:.3f}' for w in walls)} s", file=out)
-    print(f"  best wall    : {best:.3f} s", file=out)
-    print(f"  real-time    : {rtf:.1f}x   (target >= {TARGET_RTF:g}x: {'met' if rtf >= TARGET_RTF else 'NOT met'})", file=out)
+    print(f"  best wall    : {best:.3f} s   (CPU time of the runs: {', '.join(f'{c:.3f}' for c in cpus)} s)", file=out)
+    verdict = "met" if rtf >= TARGET_RTF else "NOT met"
+    print(f"  real-time    : {rtf:.1f}x   (target >= {TARGET_RTF:g}x: {verdict})", file=out)
     print(f"  {pinning}", file=out)
-    print(f"  machine      : nproc {info['nproc']}, {info['cpu']}, python {info['python']}, numpy {info['numpy']}", file=out)
+    py, npv = info["python"], info["numpy"]
+    print(f"  machine      : nproc {info['nproc']}, {info['cpu']}, python {py}, numpy {npv}", file=out)
     env = ", ".join(f"{k}={'(unset)' if v is None else repr(v)}" for k, v in info["env"].items())
     print(f"  environment  : {env}", file=out)
     if args.json == "-":

@@ -18,7 +18,7 @@ from agent.estimate import Reception
 from agent.params import Scenario
 from agent.protocol import Radio, Sense
 from world import sensors
-from world.physics import step_bodies
+from world.physics import _step_bodies_lists
 from world.target import _escape_force_xy, force_noise
 
 # spawn keys of the per-entity generators (SeedSequence(seed, spawn_key=...))
@@ -145,12 +145,14 @@ class World:
             pending = self.pending[i]
             for n, r in enumerate(heard):
                 payload = (r.theta, r.v, r.phi, r.tau[0], r.tau[1])
-                pending.append(sensors._reception(xy[i], xy[r.robot], r.robot, payload, w[n * nw : (n + 1) * nw], s))
+                noise = w[n * nw : (n + 1) * nw]
+                pending.append(sensors._reception(xy[i], xy[r.robot], r.robot, payload, noise, s))
 
     def step(self, commands: dict[int, tuple[float, float]]) -> None:
         """Actuators then RK4 to t_{k+1}. A missing or non-finite command holds u_{k-1}."""
         rp, dt = self.sc.robot, self.dt
         ids = self.ids()
+        taus = []
         for i in ids:
             u = commands.get(i)
             if u is None or not (math.isfinite(u[0]) and math.isfinite(u[1])):
@@ -160,24 +162,28 @@ class World:
             u1, u2 = float(u[0]), float(u[1])
             (t1, t2), (p1, p2) = self.tau[i].tolist(), self.u_prev[i].tolist()
             # model.actuator_step (Eqs 37-39) on floats
-            self.tau[i] = np.array(
-                [
-                    model._actuator_scalar(t1, p1, u1, rp.tau1_max, dt, rp.rho),
-                    model._actuator_scalar(t2, p2, u2, rp.tau2_max, dt, rp.rho),
-                ]
+            tau = (
+                model._actuator_scalar(t1, p1, u1, rp.tau1_max, dt, rp.rho),
+                model._actuator_scalar(t2, p2, u2, rp.tau2_max, dt, rp.rho),
             )
+            taus.append(tau)
+            self.tau[i] = np.array(tau)
             self.u_prev[i] = np.array([u1, u2])
         noise = force_noise(self.rng_target, self.sc.target, dt)
-        R = np.array([self.robots[i] for i in ids]).reshape(len(ids), 8)
-        T = np.array([self.tau[i] for i in ids]).reshape(len(ids), 2)
-        R, self.target = step_bodies(R, self.target, T, noise, dt, rp, self.sc.target)
-        for n, i in enumerate(ids):
-            self.robots[i] = R[n]
+        # physics.step_bodies on the floats it would convert to
+        states = [self.robots[i].tolist() for i in ids]
+        states, target = _step_bodies_lists(states, self.target.tolist(), taus, noise.tolist(), dt, rp, self.sc.target)
+        clip = rp.steering_stop
+        for i, X in zip(ids, states):
+            over = clip and abs(X[7]) > rp.steer_limit  # step_bodies' clip_steering, per robot
+            self.robots[i] = model.clip_steering(np.array(X), rp) if over else np.array(X)
+        self.target = np.array(target)
         self.k += 1
 
     def true_force(self) -> np.ndarray:
         ids = self.ids()
         if not ids:
             return np.zeros(2)
-        xy = [self.robots[i][[0, 2]].tolist() for i in ids]
-        return np.array(_escape_force_xy(xy, float(self.target[0]), float(self.target[2])))
+        xy = [(X[0], X[2]) for X in (self.robots[i].tolist() for i in ids)]
+        tx, _, ty, _ = self.target.tolist()
+        return np.array(_escape_force_xy(xy, tx, ty))

@@ -227,7 +227,7 @@ class WorldNode:
                 continue
             if msg.k != k:
                 if msg.k < k:
-                    self.late += 1  # arrived after its tick was integrated
+                    self.late += topic == "actuate"  # a command that arrived after its tick
                 else:
                     self.reject()
                 continue

@@ -20,7 +20,12 @@ import numpy as np
 
 from agent import model
 from agent.params import RobotParams, TargetParams
-from world.target import _escape_force_xy, _target_rates, escape_force, target_derivative
+from world.target import (
+    _escape_force_xy,
+    _target_rates,
+    escape_force,
+    target_derivative,
+)
 
 
 def joint_derivative(robots, target, tau, noise, rp: RobotParams, tp: TargetParams):
@@ -31,30 +36,50 @@ def joint_derivative(robots, target, tau, noise, rp: RobotParams, tp: TargetPara
     return f_r, f_t
 
 
-def _car_rates(X, tau1: float, tau2: float, m: float, d: float, k1: float):
-    """f(X, tau) of Eq 17 on floats: X 8 floats -> 8-tuple."""
-    theta, v, phi = X[4], X[6], X[7]
-    cp = math.cos(phi)
-    a = model._coefficients_cs(math.cos(theta), math.sin(theta), cp, math.sin(phi), d, k1)
-    x_dd, y_dd, th_dd, v_dot = model._rates_a(a, cp, v, tau1, tau2, m, d)
-    return (X[1], x_dd, X[3], y_dd, X[5], th_dd, v_dot, tau1)
+def _car_accels(theta: float, v: float, phi: float, tau1: float, tau2: float, m, d, k1):
+    """The nonlinear rows of Eq 17 on floats: (x_ddot, y_ddot, theta_ddot, v_dot)."""
+    try:
+        ct, st, cp, sp = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
+    except ValueError:  # an infinite angle: NaN, as numpy gives
+        ct, st, cp, sp = np.cos(theta), np.sin(theta), np.cos(phi), np.sin(phi)
+    a = model._coefficients_cs(ct, st, cp, sp, d, k1)
+    return model._rates_a(a, cp, v, tau1, tau2, m, d)
 
 
 def _rk4_car(X, tau1: float, tau2: float, dt: float, m: float, d: float, k1: float):
     """Classical RK4 of one car (tau held), as model.rk4_step. X: 8 floats.
 
-    Returns (X(t + dt) as a list, the (x, y) of the four stage states)."""
+    f(X) = (x_dot, x_ddot, y_dot, y_ddot, theta_dot, theta_ddot, v_dot, tau1) (Eq 17); the
+    stage states X + h k are written out component by component (same arithmetic as the
+    vector form). Returns (X(t + dt) as a list, the (x, y) of the four stage states)."""
+    x, xd, y, yd, th, thd, v, ph = X
     h = 0.5 * dt
-    k1r = _car_rates(X, tau1, tau2, m, d, k1)
-    X2 = [x + h * k for x, k in zip(X, k1r)]
-    k2r = _car_rates(X2, tau1, tau2, m, d, k1)
-    X3 = [x + h * k for x, k in zip(X, k2r)]
-    k3r = _car_rates(X3, tau1, tau2, m, d, k1)
-    X4 = [x + dt * k for x, k in zip(X, k3r)]
-    k4r = _car_rates(X4, tau1, tau2, m, d, k1)
+    # k1 = f(X)
+    a1, b1, c1, e1 = _car_accels(th, v, ph, tau1, tau2, m, d, k1)
+    # k2 = f(X + h k1)
+    x2, xd2, y2, yd2 = x + h * xd, xd + h * a1, y + h * yd, yd + h * b1
+    th2, thd2, v2, ph2 = th + h * thd, thd + h * c1, v + h * e1, ph + h * tau1
+    a2, b2, c2, e2 = _car_accels(th2, v2, ph2, tau1, tau2, m, d, k1)
+    # k3 = f(X + h k2)
+    x3, xd3, y3, yd3 = x + h * xd2, xd + h * a2, y + h * yd2, yd + h * b2
+    th3, thd3, v3, ph3 = th + h * thd2, thd + h * c2, v + h * e2, ph + h * tau1
+    a3, b3, c3, e3 = _car_accels(th3, v3, ph3, tau1, tau2, m, d, k1)
+    # k4 = f(X + dt k3)
+    x4, xd4, y4, yd4 = x + dt * xd3, xd + dt * a3, y + dt * yd3, yd + dt * b3
+    th4, thd4, v4, ph4 = th + dt * thd3, thd + dt * c3, v + dt * e3, ph + dt * tau1
+    a4, b4, c4, e4 = _car_accels(th4, v4, ph4, tau1, tau2, m, d, k1)
     h6 = dt / 6.0
-    X_new = [x + h6 * (a + 2.0 * b + 2.0 * c + e) for x, a, b, c, e in zip(X, k1r, k2r, k3r, k4r)]
-    return X_new, ((X[0], X[2]), (X2[0], X2[2]), (X3[0], X3[2]), (X4[0], X4[2]))
+    X_new = [
+        x + h6 * (xd + 2.0 * xd2 + 2.0 * xd3 + xd4),
+        xd + h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4),
+        y + h6 * (yd + 2.0 * yd2 + 2.0 * yd3 + yd4),
+        yd + h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4),
+        th + h6 * (thd + 2.0 * thd2 + 2.0 * thd3 + thd4),
+        thd + h6 * (c1 + 2.0 * c2 + 2.0 * c3 + c4),
+        v + h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4),
+        ph + h6 * (tau1 + 2.0 * tau1 + 2.0 * tau1 + tau1),
+    ]
+    return X_new, ((x, y), (x2, y2), (x3, y3), (x4, y4))
 
 
 def step_bodies(robots, target, tau, noise, dt: float, rp: RobotParams, tp: TargetParams):
@@ -65,10 +90,28 @@ def step_bodies(robots, target, tau, noise, dt: float, rp: RobotParams, tp: Targ
     """
     robots = np.asarray(robots, dtype=float)
     n = robots.shape[0]
+    r_new, t_new = _step_bodies_lists(
+        robots.tolist(),
+        np.asarray(target, dtype=float).tolist(),
+        np.asarray(tau, dtype=float).reshape(n, 2).tolist(),
+        np.asarray(noise, dtype=float).tolist(),
+        dt,
+        rp,
+        tp,
+    )
+    r_out = np.array(r_new, dtype=float).reshape(n, 8)
+    if rp.steering_stop and any(abs(X[7]) > rp.steer_limit for X in r_new):
+        r_out = model.clip_steering(r_out, rp)
+    return r_out, np.array(t_new)
+
+
+def _step_bodies_lists(robots, target, tau, noise, dt: float, rp: RobotParams, tp: TargetParams):
+    """`step_bodies` on floats (robots N lists of 8, target 4, tau N pairs, noise 2) without
+    the final clip_steering, which the caller applies. Returns (N lists of 8, list of 4)."""
     m, d, k1 = model._constants(rp)
     lim = rp.steer_limit
     r_new, stages = [], []
-    for X, (tau1, tau2) in zip(robots.tolist(), np.asarray(tau, dtype=float).reshape(n, 2).tolist()):
+    for X, (tau1, tau2) in zip(robots, tau):
         # model.steering_stop_tau on floats: no steering rate that pushes Phi past the stop
         if rp.steering_stop and ((X[7] >= lim and tau1 > 0) or (X[7] <= -lim and tau1 < 0)):
             tau1 = 0.0
@@ -76,8 +119,7 @@ def step_bodies(robots, target, tau, noise, dt: float, rp: RobotParams, tp: Targ
         r_new.append(X_new)
         stages.append(xy)
     # the target (Eqs 40-42), its escape force from the cars' positions at each stage
-    w = np.asarray(noise, dtype=float).tolist()
-    T = np.asarray(target, dtype=float).tolist()
+    w, T = noise, target
     h = 0.5 * dt
     k1t = _target_rates(T, _escape_force_xy([s[0] for s in stages], T[0], T[2]), w, tp)
     T2 = [x + h * k for x, k in zip(T, k1t)]
@@ -88,7 +130,4 @@ def step_bodies(robots, target, tau, noise, dt: float, rp: RobotParams, tp: Targ
     k4t = _target_rates(T4, _escape_force_xy([s[3] for s in stages], T4[0], T4[2]), w, tp)
     h6 = dt / 6.0
     t_new = [x + h6 * (a + 2.0 * b + 2.0 * c + e) for x, a, b, c, e in zip(T, k1t, k2t, k3t, k4t)]
-    r_out = np.array(r_new, dtype=float).reshape(n, 8)
-    if rp.steering_stop and any(abs(X[7]) > lim for X in r_new):
-        r_out = model.clip_steering(r_out, rp)
-    return r_out, np.array(t_new)
+    return r_new, t_new

@@ -14,7 +14,6 @@ import numpy as np
 from agent.estimate import Reception
 from agent.params import SensorParams
 
-
 # Each function draws its standard normals in one call; `_camera`, `_tracer`, `_reception`
 # take them as floats instead, so the world can draw a tick's worth in one call (a Generator
 # gives the same numbers for standard_normal(a + b) as for standard_normal(a), then (b)).

@@ -21,16 +21,22 @@ from agent.params import TargetParams
 
 def escape_force(robot_xy: np.ndarray, target_xy) -> np.ndarray:
     """Eq 41: F_t = sum_i r_it / |r_it|^2 over present robots. robot_xy (N, 2) -> (2,)."""
-    xy = np.asarray(robot_xy, dtype=float).reshape(-1, 2).tolist()
-    return np.array(_escape_force_xy(xy, float(target_xy[0]), float(target_xy[1])))
+    r = np.asarray(target_xy)[None, :] - robot_xy  # Eq 42
+    d2 = np.sum(r * r, axis=1)
+    return np.sum(r / d2[:, None], axis=0)
 
 
 def _escape_force_xy(robot_xy, tx: float, ty: float) -> tuple[float, float]:
-    """Eq 41 on floats: robot_xy rows (x_i, y_i) (further entries ignored)."""
+    """`escape_force` on floats (the world's per-tick path): robot_xy rows (x_i, y_i).
+
+    A robot exactly on the target gives NaN, as numpy's 0 / 0 does (not ZeroDivisionError).
+    """
     fx = fy = 0.0
     for p in robot_xy:
         rx, ry = tx - p[0], ty - p[1]  # Eq 42: r_it = p_t - p_i
         d2 = rx * rx + ry * ry
+        if d2 == 0.0:
+            return math.nan, math.nan
         fx += rx / d2
         fy += ry / d2
     return fx, fy
