@@ -31,6 +31,7 @@ class Brain:
         self.nonfinite_commands = 0
         self.last_info: dict = {}
         self._coef = None  # (sense, coefficients at its state), see _coefficients
+        self._R_R: dict[int, float] = {}  # R_R by group size
 
     def own_velocity(self, theta: float, v: float, phi: float) -> tuple[float, float]:
         """Eqs 4-5 from proprioception."""
@@ -95,7 +96,7 @@ class Brain:
         rel_team = [row[:4] for row in bank_x]  # = self.bank.relative()
 
         # escape force and target acceleration (Eq 90, Eq 40 with estimates)
-        F_hat = _escape_force_xy(x_it[0], x_it[2], [(r[0], r[2]) for r in rel_team])
+        F_hat = _escape_force_xy(x_it[0], x_it[2], rel_team, iy=2)
         self.F_hat = np.array(F_hat)
         vt = (x_it[1] + own_vel[0], x_it[3] + own_vel[1])
         a_t = (
@@ -104,7 +105,10 @@ class Brain:
         )
 
         # group law (Eqs 100-103) and torques (Eqs 25-35)
-        R_R = c.R_R_for(sc.run.mode, len(self.bank.ids) + 1)
+        n_group = len(self.bank.ids) + 1
+        R_R = self._R_R.get(n_group)
+        if R_R is None:  # c.R_R_for depends on the group size only (params are frozen)
+            R_R = self._R_R[n_group] = c.R_R_for(sc.run.mode, n_group)
         q_dd_d = control.desired_acceleration(rel_team, x_it, a_t, R_R, c)
         if c.desired_velocity == "integrated":
             base = own_vel if self.q_d_d is None else self.q_d_d

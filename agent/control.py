@@ -48,7 +48,7 @@ def desired_acceleration(
     two_sided = c.robot_spring == "two_sided"
     rows = rel_team.tolist() if isinstance(rel_team, np.ndarray) else rel_team
     for row in rows:
-        x, xd, y, yd = float(row[0]), float(row[1]), float(row[2]), float(row[3])
+        x, xd, y, yd = row[0], row[1], row[2], row[3]
         R = math.hypot(x, y)
         if R > 1e-9 and (two_sided or R < R_R):
             s = c.kp * (R - R_R) / R  # k_p (R_ij - R_R) e_ij

@@ -244,11 +244,14 @@ def _F_base(dt: float) -> np.ndarray:
 
 def ekf_predict(x, P, fx, F, Q, dt):
     """x+ = x + f dt (Euler, Eq 19), P+ = F P F' + Q. Works on stacks (..., n)."""
-    x_new = x + dt * fx
+    return x + dt * fx, _predict_cov(P, F, Q)
+
+
+def _predict_cov(P, F, Q):
+    """P+ = F P F' + Q of `ekf_predict`."""
     if P.ndim == 2 and F.ndim == 2:  # one filter: ndarray.dot costs half of matmul's call
-        return x_new, F.dot(P).dot(F.T) + Q
-    P_new = F @ P @ F.swapaxes(-1, -2) + Q
-    return x_new, P_new
+        return F.dot(P).dot(F.T) + Q
+    return F @ P @ F.swapaxes(-1, -2) + Q
 
 
 def ekf_update(x, P, y, H, R):
@@ -296,7 +299,8 @@ def _joseph_predict(P, K, H, R, F, Q, C, W):
     W, W_P, W_R = W if isinstance(W, tuple) else (W, W[..., :n, :n], W[..., n:, n:])
     np.subtract(_eye(n), K @ H, out=C_A)
     C_K[...] = K
-    W_P[...] = P
+    if P is not W_P:  # (the caller may have built P in W's block already)
+        W_P[...] = P
     W_R[...] = R
     G = F @ C
     return G @ W @ G.swapaxes(-1, -2) + Q
@@ -542,7 +546,8 @@ class TeammateBank:
         """For _update_predict with M teammate filters (n = M + 1: and the target): the
         update and predict packs, C (n, 8, 13), W (n, 13, 13) zero outside its blocks, Q
         (n, 8, 8) (self.Q, then 0 for the target), and zero (n, 8), (n, 8, 8) stacks for x
-        and P of which only [:M] and the target's [M, :4(, :4)] are written."""
+        and P of which only [:M] and the target's [M, :4(, :4)] are written; the P stack is
+        W's P block, so _joseph_predict finds P in place."""
         with_target = n > M
         u_pack = self._pack("update+target" if with_target else "update", M)
         p_pack = self._pack("predict+target" if with_target else "predict", M)
@@ -551,7 +556,7 @@ class TeammateBank:
         C, W = np.zeros((n, 8, 13)), np.zeros((n, 13, 13))
         C = (C, C[..., :8], C[..., 8:])  # with the views _joseph_predict writes
         W = (W, W[..., :8, :8], W[..., 8:, 8:])
-        return u_pack, p_pack, C, W, Q, np.zeros((n, 8)), np.zeros((n, 8, 8))
+        return u_pack, p_pack, C, W, Q, np.zeros((n, 8)), W[1]
 
     def _measurement(self, xs: np.ndarray, zs: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(y, H, R) for the filters xs (M, 8) and measurements zs (M lists of 5): the
@@ -572,8 +577,10 @@ class TeammateBank:
             except (ValueError, ZeroDivisionError):  # range 0: numpy's inf / NaN, as the batch
                 terms = _teammate_terms(np.float64(rx), np.float64(ry), s, np.hypot, np.log)
                 zx, zy, h00, h02, h12, r00, r01, r11 = (float(t) for t in terms)
-            values += (z[0] - zx, z[1] - zy, _wrap_scalar(z[2] - theta), z[3] - v, z[4] - phi)
-            values += (h00, h02, h02, h12, r00, r01, r01, r11)
+            values += (
+                z[0] - zx, z[1] - zy, _wrap_scalar(z[2] - theta), z[3] - v, z[4] - phi,  # y
+                h00, h02, h02, h12, r00, r01, r01, r11,
+            )  # fmt: skip
         return values
 
     def _insert(self, j, x0, P0, tau, t):
@@ -670,15 +677,16 @@ def escape_force_estimate(rel_target_pos, rel_team_pos) -> np.ndarray:
     return np.sum(pts / d2[:, None], axis=0)
 
 
-def _escape_force_xy(tx: float, ty: float, team) -> tuple[float, float]:
+def _escape_force_xy(tx: float, ty: float, team, iy: int = 1) -> tuple[float, float]:
     """`escape_force_estimate` on floats (the brain's per-tick path): r_hat_it = (tx, ty),
-    team = rows (x_ij, y_ij) of r_hat_ij. A zero distance gives NaN, as numpy's 0 / 0."""
+    team = rows of r_hat_ij with x_ij at [0] and y_ij at [iy] (2 for rows of X_ij).
+    A zero distance gives NaN, as numpy's 0 / 0."""
     d2 = tx * tx + ty * ty
     if d2 == 0.0:
         return math.nan, math.nan
     fx, fy = tx / d2, ty / d2
     for row in team:
-        px, py = tx - row[0], ty - row[1]  # r_hat_jt = r_hat_it - r_hat_ij
+        px, py = tx - row[0], ty - row[iy]  # r_hat_jt = r_hat_it - r_hat_ij
         d2 = px * px + py * py
         if d2 == 0.0:
             return math.nan, math.nan
@@ -716,16 +724,16 @@ class TargetFilter:
             0.0,
             (-tp.c_t / tp.m_t * own_vel_prev[1] - own_acc_prev[1]) * dt,
         )
-        # the 4-vector on floats: fx = (phi_t x + B_t F_hat dt + corr - x) / dt
-        x0, x1, x2, x3 = x = self.x.tolist()
+        # Eq 88 on floats (the ekf_predict step with f = (X_it+ - X_it) / dt)
+        x0, x1, x2, x3 = self.x.tolist()
         f0, f1 = F_hat.tolist() if isinstance(F_hat, np.ndarray) else map(float, F_hat)
         if self._rows[0] is not self.phi or self._rows[1] is not self.B:
             self._rows = (self.phi, self.B, self.phi.tolist(), self.B.tolist())
-        fx = [
-            (p0 * x0 + p1 * x1 + p2 * x2 + p3 * x3 + (b0 * f0 + b1 * f1) * dt + c - xi) / dt
-            for (p0, p1, p2, p3), (b0, b1), c, xi in zip(self._rows[2], self._rows[3], corr, x)
+        x_new = [
+            p0 * x0 + p1 * x1 + p2 * x2 + p3 * x3 + (b0 * f0 + b1 * f1) * dt + c
+            for (p0, p1, p2, p3), (b0, b1), c in zip(self._rows[2], self._rows[3], corr)
         ]
-        self.x, self.P = ekf_predict(self.x, self.P, np.array(fx), self.phi, self.Q, dt)
+        self.x, self.P = np.array(x_new), _predict_cov(self.P, self.phi, self.Q)
 
     def update(self, z: np.ndarray) -> None:
         """Eqs 89-92 (Joseph form) with z = [R cos Psi, R sin Psi, x_tracer, y_tracer]."""
@@ -742,6 +750,7 @@ class TargetFilter:
         return [z0 - x0, z1 - x2, z2 - x0, z3 - x2, r00, r01, r01, r11]
 
     def _accept_update(self, x, P, y, S_inv) -> None:
-        """Store an update's result (copies: x, P may be views into a stack) and its NIS."""
-        self.x, self.P = np.array(x), np.array(P)
+        """Store an update's result (P copied: it may be a strided view into a stack) and
+        its NIS."""
+        self.x, self.P = x, np.array(P)
         self.nis = float(y.dot(S_inv).dot(y))

@@ -295,10 +295,13 @@ def actuator_step(tau_prev, u_prev, u_now, dt: float, params: RobotParams | None
     """
     p = _p(params)
     lim = np.array([p.tau1_max, p.tau2_max])
-    e = math.exp(-dt / p.rho)
-    s_now = saturate(u_now, lim)
-    s_prev = saturate(u_prev, lim)
-    return np.asarray(tau_prev) * e + (s_now + s_prev * e) * dt / (2.0 * p.rho)
+    return _actuator_filter(np.asarray(tau_prev), saturate(u_prev, lim), saturate(u_now, lim), dt, p.rho)
+
+
+def _actuator_filter(tau_prev, s_prev, s_now, dt: float, rho: float):
+    """Eq 39 on the saturated commands s_prev, s_now (floats or arrays)."""
+    e = math.exp(-dt / rho)
+    return tau_prev * e + (s_now + s_prev * e) * dt / (2.0 * rho)
 
 
 def _clip_scalar(u: float, lim: float) -> float:
@@ -311,6 +314,5 @@ def _clip_scalar(u: float, lim: float) -> float:
 
 
 def _actuator_scalar(tau_prev: float, u_prev: float, u_now: float, lim: float, dt: float, rho: float):
-    """`actuator_step` (Eqs 37-39) for one channel on floats (same expression and order)."""
-    e = math.exp(-dt / rho)
-    return tau_prev * e + (_clip_scalar(u_now, lim) + _clip_scalar(u_prev, lim) * e) * dt / (2.0 * rho)
+    """`actuator_step` (Eqs 37-39) for one channel on floats."""
+    return _actuator_filter(tau_prev, _clip_scalar(u_prev, lim), _clip_scalar(u_now, lim), dt, rho)

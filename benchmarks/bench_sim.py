@@ -1,13 +1,13 @@
 """In-process hunt benchmark (issue 2): wall time and real-time factor of `tools.sim.run`.
 
-    python3 -m benchmarks.bench_sim [--repeat 3] [--duration 120] [--no-pin] [--json [FILE]]
+    python3 -m benchmarks.bench_sim [--repeat 3] [--duration 120] [--cpu 0 | --no-pin] [--json [FILE]]
 
 Runs the default 4-robot hunt (`Scenario()`, 120 s of simulated time at dt = 0.05 s) in this
 process `--repeat` times and reports the best wall time of `run()` (process start-up and
 imports excluded) and the real-time factor duration / wall. Target: >= 100x on one core.
 
-The process pins itself to CPU 0 (os.sched_setaffinity) before numpy is imported, so
-OpenBLAS's threads share that core too; `--no-pin` leaves the affinity alone. The output
+The process pins itself to one CPU (0, or `--cpu N`; os.sched_setaffinity) before numpy is
+imported, so OpenBLAS's threads share that core too; `--no-pin` leaves the affinity alone. The output
 names the machine (nproc, CPU model, python and numpy versions) and the OpenBLAS
 environment variables as found (OPENBLAS_CORETYPE is left as the environment has it).
 """
@@ -76,7 +76,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=3, help="runs; the best wall time counts (default 3)")
     ap.add_argument("--duration", type=float, default=120.0, help="simulated seconds (default 120)")
-    ap.add_argument("--no-pin", action="store_true", help="do not pin the process to CPU 0")
+    ap.add_argument("--cpu", type=int, default=0, help="the CPU to pin to (default 0)")
+    ap.add_argument("--no-pin", action="store_true", help="do not pin the process to one CPU")
     ap.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
                     help="also write the result as JSON to FILE (or stdout with no FILE)")
     args = ap.parse_args(argv)
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
         ap.error("--repeat must be >= 1 and --duration > 0")
 
     affinity_before = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    pinning = "not pinned (--no-pin)" if args.no_pin else pin_to_one_core(0)
+    pinning = "not pinned (--no-pin)" if args.no_pin else pin_to_one_core(args.cpu)
     info = machine(affinity_before)  # imports numpy after pinning
     walls, cpus = bench(args.duration, args.repeat)
     best = min(walls)
@@ -106,7 +107,8 @@ def main(argv=None) -> int:
     out = sys.stderr if args.json == "-" else sys.stdout
     print(f"in-process hunt: {args.duration:g} s simulated, best of {args.repeat}", file=out)
     print(f"  wall times   : {', '.join(f'{w:.3f}' for w in walls)} s", file=out)
-    print(f"  best wall    : {best:.3f} s   (CPU time of the runs: {', '.join(f'{c:.3f}' for c in cpus)} s)", file=out)
+    cpu = ", ".join(f"{c:.3f}" for c in cpus)
+    print(f"  best wall    : {best:.3f} s   (CPU time of the runs: {cpu} s)", file=out)
     verdict = "met" if rtf >= TARGET_RTF else "NOT met"
     print(f"  real-time    : {rtf:.1f}x   (target >= {TARGET_RTF:g}x: {verdict})", file=out)
     print(f"  {pinning}", file=out)

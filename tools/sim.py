@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import sys
 import time
+from itertools import chain
 
 import numpy as np
 
@@ -21,8 +22,10 @@ from world.core import World
 class LogBuilder:
     """Preallocated RunLog arrays; slots are robot ids 0..n_slots-1.
 
-    The agents' rows are kept as the messages' tuples and written into the arrays in bulk
-    by `build` (a few numpy calls for the whole run instead of several per robot and tick).
+    Rows are kept as flat lists of plain numbers and written into the arrays in bulk by
+    `build` (a few numpy calls for the whole run instead of several per robot and tick);
+    the true escape force of each row is computed there too, from the recorded states, as
+    World.true_force does (Eq 41, robots in id order).
     """
 
     def __init__(self, sc: Scenario, n_ticks: int, n_slots: int):
@@ -39,48 +42,83 @@ class LogBuilder:
         self.est_target = np.full((K, N, 4), nan)
         self.est_force = np.full((K, N, 2), nan)
         self.membership: list[dict] = []
-        self._rows: list[tuple[int, int]] = []  # see agent_row
-        self._row_values: list[float] = []
-        self._rel: list[tuple[int, int, int]] = []
-        self._rel_values: list[float] = []
+        self._clear()
+
+    def _clear(self) -> None:
+        # world rows: ticks with their targets (4 values); (k, robot) of every robot and
+        # its state (8); (k, robot) of every applied torque (2)
+        self._ticks: list[int] = []
+        self._targets: list[float] = []
+        self._states: list[int] = []
+        self._state_values: list[float] = []
+        self._taus: list[int] = []
+        self._tau_values: list[float] = []
+        # agent rows: (k, robot, u, target, force, teammates, rel_pos), the messages' tuples
+        self._agent: list[tuple] = []
 
     def world_row(self, k: int, world: World) -> None:
+        self._ticks.append(k)
+        self._targets += world.target.tolist()
         for i, X in world.robots.items():
-            self.robots[k, i] = X
-        self.target[k] = world.target
-        self.force[k] = world.true_force()
+            self._states += (k, i)
+            self._state_values += X.tolist()
 
     def agent_row(self, k, robot, act, est) -> None:
-        # flat lists of plain numbers, written into the arrays by _write_agent_rows
-        self._rows.append((k, robot))
-        self._row_values.extend(act.u)
-        self._row_values.extend(est.target)
-        self._row_values.extend(est.force)
-        for j, p in zip(est.teammates, est.rel_pos):
-            self._rel.append((k, robot, j))
-            self._rel_values.extend(p)
-
-    def _write_agent_rows(self) -> None:
-        """u, est_target, est_force and est_rel of every agent_row so far (in order)."""
-        if self._rows:
-            k, robot = np.array(self._rows, dtype=np.intp).T
-            values = np.array(self._row_values, dtype=float).reshape(-1, 8)  # u 2, target 4, force 2
-            self.u[k, robot] = values[:, 0:2]
-            self.est_target[k, robot] = values[:, 2:6]
-            self.est_force[k, robot] = values[:, 6:8]
-        if self._rel:
-            k, robot, j = np.array(self._rel, dtype=np.intp).T
-            p = np.array(self._rel_values, dtype=float).reshape(-1, 2)
-            keep = j < self.est_rel.shape[2]  # teammate slots beyond the log are not recorded
-            self.est_rel[k[keep], robot[keep], j[keep]] = p[keep]
-        self._rows, self._row_values, self._rel, self._rel_values = [], [], [], []
+        # the messages are frozen and these fields tuples of numbers: safe to keep
+        self._agent.append((k, robot, act.u, est.target, est.force, est.teammates, est.rel_pos))
 
     def tau_row(self, k, world: World) -> None:
         for i, tau in world.tau.items():
-            self.tau[k, i] = tau
+            self._taus += (k, i)
+            self._tau_values += tau.tolist()
+
+    def _write_rows(self) -> None:
+        """Every row recorded so far into the arrays (in the order recorded)."""
+
+        def index(flat, n):
+            return np.array(flat, dtype=np.intp).reshape(-1, n).T
+
+        def values(flat, n):
+            return np.array(flat, dtype=float).reshape(-1, n)
+
+        if self._ticks:
+            ticks = np.array(self._ticks, dtype=np.intp)
+            self.target[ticks] = values(self._targets, 4)
+            present = np.zeros(self.robots.shape[:2], dtype=bool)
+            if self._states:
+                k, i = index(self._states, 2)
+                self.robots[k, i] = values(self._state_values, 8)
+                present[k, i] = True
+            # World.true_force at each recorded tick: robots in id order (slot order here)
+            F = np.zeros((ticks.size, 2))
+            with np.errstate(divide="ignore", invalid="ignore"):  # a robot on the target: NaN
+                for slot in range(self.robots.shape[1]):
+                    r = self.target[ticks][:, [0, 2]] - self.robots[ticks, slot][:, [0, 2]]  # Eq 42
+                    d2 = r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1]
+                    F += np.where(present[ticks, slot][:, None], r / d2[:, None], 0.0)
+            self.force[ticks] = F
+        if self._taus:
+            k, i = index(self._taus, 2)
+            self.tau[k, i] = values(self._tau_values, 2)
+        rows = self._agent
+        if rows:
+            k = np.fromiter((r[0] for r in rows), np.intp, len(rows))
+            robot = np.fromiter((r[1] for r in rows), np.intp, len(rows))
+            for col, out, n in ((2, self.u, 2), (3, self.est_target, 4), (4, self.est_force, 2)):
+                flat = chain.from_iterable(r[col] for r in rows)
+                out[k, robot] = np.fromiter(flat, float, n * len(rows)).reshape(-1, n)
+            counts = np.fromiter((len(r[5]) for r in rows), np.intp, len(rows))
+            total = int(counts.sum())
+            if total:
+                j = np.fromiter(chain.from_iterable(r[5] for r in rows), np.intp, total)
+                p = np.fromiter(chain.from_iterable(chain.from_iterable(r[6] for r in rows)), float, 2 * total)
+                k, robot, p = np.repeat(k, counts), np.repeat(robot, counts), p.reshape(-1, 2)
+                keep = j < self.est_rel.shape[2]  # teammate slots beyond the log are not recorded
+                self.est_rel[k[keep], robot[keep], j[keep]] = p[keep]
+        self._clear()
 
     def build(self, clock: str = "inprocess") -> RunLog:
-        self._write_agent_rows()
+        self._write_rows()
         sc = self.sc
         return RunLog(
             t=self.t,

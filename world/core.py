@@ -103,6 +103,7 @@ class World:
         T = self.target.tolist()
         txy = (T[0], T[2])
         n = len(self.robots)
+        t, k = self.t, self.k
         out = {}
         for i in self.ids():
             X = self.robots[i].tolist()
@@ -113,8 +114,8 @@ class World:
             w = rng.standard_normal(sensors.CAMERA_NORMALS + sensors.TRACER_NORMALS).tolist()
             out[i] = Sense(
                 robot=i,
-                k=self.k,
-                t_s=self.t,
+                k=k,
+                t_s=t,
                 theta=X[4],
                 v=X[6],
                 phi=X[7],
@@ -136,17 +137,16 @@ class World:
         by_sender = sorted((r for r in radios if r.robot in self.robots), key=lambda r: r.robot)
         xy = {i: (X[0], X[2]) for i, X in ((i, X.tolist()) for i, X in self.robots.items())}
         nw = sensors.RECEPTION_NORMALS
+        packets = [(r.robot, (r.theta, r.v, r.phi, r.tau[0], r.tau[1])) for r in by_sender]
         for i in self.ids():
-            heard = [r for r in by_sender if r.robot != i]
+            heard = [p for p in packets if p[0] != i]
             if not heard:
                 continue
             # sensors.reception per packet, in sender order; the normals drawn in one call
             w = self.rng_sensors[i].standard_normal(nw * len(heard)).tolist()
-            pending = self.pending[i]
-            for n, r in enumerate(heard):
-                payload = (r.theta, r.v, r.phi, r.tau[0], r.tau[1])
-                noise = w[n * nw : (n + 1) * nw]
-                pending.append(sensors._reception(xy[i], xy[r.robot], r.robot, payload, noise, s))
+            pending, rx_xy = self.pending[i], xy[i]
+            for n, (j, payload) in enumerate(heard):
+                pending.append(sensors._reception(rx_xy, xy[j], j, payload, w[n * nw : (n + 1) * nw], s))
 
     def step(self, commands: dict[int, tuple[float, float]]) -> None:
         """Actuators then RK4 to t_{k+1}. A missing or non-finite command holds u_{k-1}."""
@@ -172,7 +172,8 @@ class World:
         noise = force_noise(self.rng_target, self.sc.target, dt)
         # physics.step_bodies on the floats it would convert to
         states = [self.robots[i].tolist() for i in ids]
-        states, target = _step_bodies_lists(states, self.target.tolist(), taus, noise.tolist(), dt, rp, self.sc.target)
+        target = self.target.tolist()
+        states, target = _step_bodies_lists(states, target, taus, noise.tolist(), dt, rp, self.sc.target)
         clip = rp.steering_stop
         for i, X in zip(ids, states):
             over = clip and abs(X[7]) > rp.steer_limit  # step_bodies' clip_steering, per robot
