@@ -32,6 +32,7 @@ class Brain:
         self.last_info: dict = {}
         self._coef = None  # (sense, coefficients at its state), see _coefficients
         self._R_R: dict[int, float] = {}  # R_R by group size
+        self._turn_side = 0.0  # full-lock side while the reference is behind (see control)
 
     def own_velocity(self, theta: float, v: float, phi: float) -> tuple[float, float]:
         """Eqs 4-5 from proprioception."""
@@ -105,7 +106,7 @@ class Brain:
         )
 
         # group law (Eqs 100-103) and torques (Eqs 25-35)
-        n_group = len(self.bank.ids) + 1
+        n_group = len(self.bank.ids) + 1 + self.bank.recently_lost(t_prev, c.group_memory_s)
         R_R = self._R_R.get(n_group)
         if R_R is None:  # c.R_R_for depends on the group size only (params are frozen)
             R_R = self._R_R[n_group] = c.R_R_for(sc.run.mode, n_group)
@@ -118,7 +119,9 @@ class Brain:
         q_d_d = (base[0] + q_dd_d[0] * h, base[1] + q_dd_d[1] * h)
         self.q_d_d = q_d_d
         # control.torques with the coefficients computed above
-        u1, u2, info = control._torques_a(sense.v, sense.phi, q_d_d, q_dd_d, c, rp, a, ct, st)
+        u1, u2, info = control._torques_a(sense.v, sense.phi, q_d_d, q_dd_d, c, rp, a, ct, st,
+                                          self._turn_side)
+        self._turn_side = info["turn_side"]
         if not (math.isfinite(u1) and math.isfinite(u2)):
             self.nonfinite_commands += 1
             u1, u2 = 0.0, 0.0

@@ -88,9 +88,15 @@ def torques(
     return _torques_a(v, phi, q_d_d, q_dd_d, c, r, a, ct, st)
 
 
-def _torques_a(v, phi, q_d_d, q_dd_d, c: ControlParams, r: RobotParams, a, ct: float, st: float):
+def _torques_a(v, phi, q_d_d, q_dd_d, c: ControlParams, r: RobotParams, a, ct: float, st: float,
+               turn_side: float = 0.0):
     """`torques` given a = (a1..a7) at (theta, Phi) (model._coefficients_cs) and
-    ct, st = cos, sin theta: the brain shares them with its own velocity (Eqs 4-5)."""
+    ct, st = cos, sin theta: the brain shares them with its own velocity (Eqs 4-5).
+    turn_side: +1/-1, the side of the
+    full lock chosen when the reference went behind (info["turn_side"] of the previous tick,
+    0 = choose now from the sign of a9): kept while it stays behind, so that a reference
+    straight behind, where the sign of a9 is noise, does not flip the lock every tick (the
+    mean of the two locks is straight ahead: the robot would drive away from it)."""
     xd_d, yd_d = q_d_d
     xdd_d, ydd_d = q_dd_d
     a1, a2, a3, a4, a5, a6, a7 = a
@@ -113,6 +119,12 @@ def _torques_a(v, phi, q_d_d, q_dd_d, c: ControlParams, r: RobotParams, a, ct: f
         behind, w = False, 1.0
     else:
         phi_d, phi_d_dot, behind, w = _smooth_steering(a9, a10, a9_dot, a10_dot, c, r)
+        if behind:
+            if not turn_side:
+                turn_side = 1.0 if a9 >= 0.0 else -1.0
+            phi_d = turn_side * min(r.steer_limit, abs(phi_d / w) if w > 0.0 else r.steer_limit) * w
+    if not behind:
+        turn_side = 0.0
 
     tau1 = -c.k_phi * (phi - phi_d) + phi_d_dot  # Eq 35
     tau1_eff = max(-r.tau1_max, min(r.tau1_max, tau1)) if c.tau2_with_saturated_tau1 else tau1
@@ -127,7 +139,7 @@ def _torques_a(v, phi, q_d_d, q_dd_d, c: ControlParams, r: RobotParams, a, ct: f
         else:
             v_dot = max(v_dot, -v / c.brake_time_s)
     tau2 = r.m * (v_dot * a6 + tau1_eff * v * a7)  # Eq 15 (= Eq 26 for the paper law)
-    return tau1, tau2, {"phi_d": phi_d, "phi_d_dot": phi_d_dot}
+    return tau1, tau2, {"phi_d": phi_d, "phi_d_dot": phi_d_dot, "turn_side": turn_side}
 
 
 def _smooth_steering(a9, a10, a9_dot, a10_dot, c: ControlParams, r: RobotParams):

@@ -385,6 +385,7 @@ class TeammateBank:
         self.P = np.zeros((0, 8, 8))
         self.tau = np.zeros((0, 2))
         self.last_heard = np.zeros(0)
+        self.lost: dict[int, float] = {}  # teammate -> last packet time, for filters dropped by the timeout
         self.Q = teammate_Q(est, dt)
         self.nis = np.zeros(0)
         # R_2^ij without its position block (Eq 58): the payload noise, constant
@@ -584,6 +585,7 @@ class TeammateBank:
         return values
 
     def _insert(self, j, x0, P0, tau, t):
+        self.lost.pop(j, None)
         pos = int(np.searchsorted(np.array(self.ids, dtype=int), j))
         self.ids.insert(pos, j)
         self.x = np.insert(self.x, pos, x0, axis=0)
@@ -599,9 +601,21 @@ class TeammateBank:
         if t_now - min(self.last_heard.tolist()) <= limit:
             return
         keep = (t_now - self.last_heard) <= limit
+        for j, k, lh in zip(self.ids, keep.tolist(), self.last_heard.tolist()):
+            if not k:
+                self.lost[j] = lh
         self.ids = [j for j, k in zip(self.ids, keep) if k]
         self.x, self.P = self.x[keep], self.P[keep]
         self.tau, self.last_heard = self.tau[keep], self.last_heard[keep]
+
+    def recently_lost(self, t_now: float, memory_s: float) -> int:
+        """How many teammates whose filter the timeout dropped were last heard at most
+        memory_s before t_now (older ones are forgotten)."""
+        if not self.lost:
+            return 0
+        for j in [j for j, lh in self.lost.items() if t_now - lh > memory_s + 1e-9]:
+            del self.lost[j]
+        return len(self.lost)
 
     def relative(self) -> np.ndarray:
         """(M, 4) rows [x_ij, x_dot_ij, y_ij, y_dot_ij] for the controller."""

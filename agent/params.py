@@ -30,6 +30,10 @@ interpretation ledger). Derived quantities are properties, never stored defaults
 | sigma_R    | sensors.sigma_R       | camera range noise, Eq 73                 | m         | Table 1       |
 | sigma_Psi  | sensors.sigma_psi_cam | camera bearing noise, Eq 73               | rad       | Table 1       |
 | sigma_x,y  | sensors.sigma_tracer_x/y | tracer noise, Eq 77                    | m         | Table 1       |
+| p_loss     | radio.loss            | probability that a packet is lost         | -         | ours (faults) |
+| D          | radio.delay_ticks     | extra delivery delay of every packet      | ticks (dt)| ours (faults) |
+| R_max      | radio.max_range_m     | no reception beyond this sender distance  | m         | ours (faults) |
+| -          | radio.partitions      | (t0, t1, side A, side B): A and B deaf to each other | s, ids | ours (faults) |
 """
 
 from __future__ import annotations
@@ -107,6 +111,7 @@ class ControlParams:
     hunt_slack: float = 0.95  # ours: hunting R_R = slack * 2 R_t sin(pi/N) (literal: 1.0)
     # interpretations (docs/PAPER.md); each has a value that selects the literal paper reading
     spacing: str = "by_count"  # by_count (ours: 2 R_t sin(pi/N), N = 1 + teammates heard) | fixed (paper)
+    group_memory_s: float = 0.0  # s: a teammate whose filter timed out still counts in N (by_count) this long after its last packet (ours)
     robot_spring: str = "one_sided"  # one_sided (text after Eq 103) | two_sided (Eq 100 literal)
     desired_velocity: str = "own_plus_accel"  # own_plus_accel | integrated (literal)
     steering_law: str = "smooth"  # smooth (ours) | paper (Eqs 31-35 literal)
@@ -166,6 +171,20 @@ class EstimatorParams:
 
 
 @dataclass(frozen=True)
+class RadioParams:
+    """[radio]: faults of the world's radio medium (ours, not in the paper; all off by default,
+    docs/RELIABILITY.md). A broadcast of tick k is measured on the geometry of t_k; faults
+    decide whether and when each receiver gets it."""
+
+    loss: float = 0.0  # p_loss, probability that one packet (sender -> receiver) is lost, in [0, 1]
+    delay_ticks: int = 0  # D, extra ticks in flight: delivered with sense_{k+1+D} (the filter fuses it as of t_{k+D})
+    max_range_m: float | None = None  # R_max, m: lost when sender and receiver are farther apart; None -> unlimited
+    # each partition: (t0_s, t1_s, side A ids, side B ids): a packet sent at t0 <= t_k < t1
+    # between a robot of A and one of B (either direction) is lost
+    partitions: tuple[tuple[float, float, tuple[int, ...], tuple[int, ...]], ...] = ()
+
+
+@dataclass(frozen=True)
 class InitialParams:
     """[initial]: initial conditions. Empty robot list -> the seeded spawn rule."""
 
@@ -176,6 +195,10 @@ class InitialParams:
     spawn_half_extent: tuple[float, float] = (5.0, 8.0)  # m, uniform box around the centre
     spawn_heading_spread_deg: float = 45.0  # heading ~ U(-spread, spread) towards +x
     spawn_min_separation: float = 3.0  # m
+    # robots that join after t = 0 (ours): the same rule in this box instead, nearer the target
+    # ("none": spawn_center / spawn_half_extent as at t = 0)
+    join_spawn_center: tuple[float, float] | None = (-9.0, 0.0)  # m, relative to the target
+    join_spawn_half_extent: tuple[float, float] | None = (2.0, 4.0)  # m
 
 
 @dataclass(frozen=True)
@@ -195,6 +218,7 @@ class Scenario:
     control: ControlParams = field(default_factory=ControlParams)
     sensors: SensorParams = field(default_factory=SensorParams)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    radio: RadioParams = field(default_factory=RadioParams)
     initial: InitialParams = field(default_factory=InitialParams)
     schedule: ScheduleParams = field(default_factory=ScheduleParams)
 
@@ -206,6 +230,7 @@ TABLES = {
     "control": ControlParams,
     "sensors": SensorParams,
     "estimator": EstimatorParams,
+    "radio": RadioParams,
     "initial": InitialParams,
     "schedule": ScheduleParams,
 }

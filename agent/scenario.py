@@ -95,9 +95,13 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise _TypeMismatchError(f"{where} must be a float, got {_show(value)}")
-        if not math.isfinite(value):
+        try:
+            f = float(value)
+        except OverflowError:  # an int beyond the float range
+            raise ScenarioError(f"{where} must be finite, got {_show(value)}") from None
+        if not math.isfinite(f):
             raise ScenarioError(f"{where} must be finite, got {value!r}")
-        return float(value)
+        return f
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             raise _TypeMismatchError(f"{where} must be an integer, got {_show(value)}")
@@ -134,6 +138,7 @@ POSITIVE = (
     "control.k_phi", "control.R_t", "control.R_R", "control.cover_factor",
     "control.hunt_slack", "control.horizon_s", "control.brake_time_s",
     "estimator.teammate_timeout_s",
+    "radio.max_range_m",
 )  # fmt: skip
 NON_NEGATIVE = (
     "run.seed",
@@ -142,6 +147,7 @@ NON_NEGATIVE = (
     "control.kp_t_near", "control.kd_t_near", "control.delta", "control.a",
     "control.speed_floor", "control.turn_threshold", "control.turn_speed",
     "estimator.teammate_accel_noise",
+    "radio.loss", "radio.delay_ticks",
     "initial.spawn_heading_spread_deg", "initial.spawn_min_separation",
 )  # fmt: skip
 AT_LEAST_ONE = ("run.robots",)
@@ -204,6 +210,8 @@ def _validate(s: Scenario) -> None:
     init = s.initial
     for axis, half in zip("xy", init.spawn_half_extent, strict=True):
         _check(half >= 0, f"initial.spawn_half_extent ({axis}) must be >= 0, got {half!r}")
+    for axis, half in zip("xy", init.join_spawn_half_extent or (0.0, 0.0), strict=True):
+        _check(half >= 0, f"initial.join_spawn_half_extent ({axis}) must be >= 0, got {half!r}")
     _check(
         len(init.robots) <= run.robots,
         f"initial.robots lists {len(init.robots)} robots but run.robots = {run.robots}",
@@ -216,6 +224,16 @@ def _validate(s: Scenario) -> None:
             f"initial.robots[{i}] Phi_deg must be within +-{limit_deg:.6g}"
             f" (robot.steer_limit), got {phi_deg!r}",
         )
+
+    _check(s.radio.loss <= 1.0, f"radio.loss must be <= 1, got {s.radio.loss!r}")
+    for i, (t0, t1, side_a, side_b) in enumerate(s.radio.partitions):
+        where = f"radio.partitions[{i}]"
+        _check(t0 >= 0, f"{where} t0_s must be >= 0, got {t0!r}")
+        _check(t0 < t1, f"{where} must have t0_s < t1_s, got {t0!r}, {t1!r}")
+        for side, ids in (("A", side_a), ("B", side_b)):
+            _check(all(j >= 0 for j in ids), f"{where} side {side} robot ids must be >= 0, got {list(ids)!r}")
+        both = sorted(set(side_a) & set(side_b))
+        _check(not both, f"{where} sides A and B must be disjoint, both list {both!r}")
 
     for i, (t_s, event, index) in enumerate(s.schedule.events):
         where = f"schedule.events[{i}]"

@@ -124,15 +124,20 @@ def message_from_json(schema: str, data: bytes, seq: int = 0, stamp_ns: int = 0)
     NaN field -> NaN). Raises protocol.ProtocolError naming the field."""
     try:
         body = json.loads(data)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise P.ProtocolError(f"field '<message>': not JSON ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # not UTF-8 / JSON, an int of > 4300 digits, too deep
+        raise P.ProtocolError(f"field '<message>': not JSON ({type(exc).__name__}: {exc})"[:200]) from None
     if not isinstance(body, dict):
         raise P.ProtocolError("field '<message>': expected a JSON object")
     name = schema.removeprefix("hunt.")
-    for key in _nan_fields(name) & set(body):
-        body[key] = _none_to_nan(body[key])
     envelope = {"schema": schema, "version": P.SCHEMA_VERSION, "seq": int(seq), "stamp_ns": int(stamp_ns)}
-    msg, _, _ = P.decode(msgpack.packb({**envelope, **body}, use_bin_type=True))
+    try:
+        for key in _nan_fields(name) & set(body):
+            body[key] = _none_to_nan(body[key])
+        packed = msgpack.packb({**envelope, **body}, use_bin_type=True)
+    except (OverflowError, ValueError, TypeError, RecursionError) as exc:
+        # an integer beyond 64 bits, a lone surrogate in a string, nesting too deep for msgpack
+        raise P.ProtocolError(f"field '<message>': not a protocol value ({type(exc).__name__}: {exc})"[:200]) from None
+    msg, _, _ = P.decode(packed)
     return msg
 
 
@@ -459,7 +464,7 @@ class Recording:
             )
         try:
             return scenario_from_dict(json.loads(text))
-        except (json.JSONDecodeError, ScenarioError) as exc:
+        except (ValueError, RecursionError) as exc:  # not JSON (or too deep / long ints), ScenarioError
             raise RecordingError(f"{self.name}: its scenario metadata is not readable: {exc}") from None
 
     def summary(self):

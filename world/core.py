@@ -5,6 +5,13 @@ One tick k, driven by whoever owns the clock (the in-process runner or world/nod
     ... robots answer with Actuate_k and Radio_k ...
     world.radio(radios)               # the medium: receptions delivered with sense_{k+1}
     world.step(commands)              # actuators (Eqs 37-39) + RK4 to t_{k+1}
+
+Radio faults ([radio], all off by default; docs/RELIABILITY.md): a packet (sender j ->
+receiver i) is lost with probability radio.loss (a uniform from receiver i's own radio
+generator, drawn only when loss > 0), lost beyond radio.max_range_m and lost while a
+partition separates j and i; the survivors are delivered radio.delay_ticks later. The
+reception noise is drawn for every packet before the faults decide, so a fault changes the
+sensor noise stream of no robot.
 """
 
 from __future__ import annotations
@@ -25,6 +32,7 @@ from world.target import _escape_force_xy, force_noise
 KEY_TARGET = 0
 KEY_SENSORS = 1
 KEY_SPAWN = 2
+KEY_RADIO = 3  # radio faults: packet-loss draws, per receiver
 
 
 def generator(seed: int, *key: int) -> np.random.Generator:
@@ -45,6 +53,12 @@ class World:
         self.rng_sensors: dict[int, np.random.Generator] = {}
         self.pending: dict[int, list[Reception]] = {}
         self.rejected_commands = 0
+        self.rng_radio: dict[int, np.random.Generator] = {}
+        # delayed packets: delivery tick -> receiver -> receptions (radio.delay_ticks > 0)
+        self.in_flight: dict[int, dict[int, list[Reception]]] = {}
+        # packets the medium did not deliver, by cause (a packet is counted once, first cause)
+        self.radio_lost = {"loss": 0, "range": 0, "partition": 0}
+        self.radio_delivered = 0
 
     @property
     def t(self) -> float:
@@ -56,7 +70,9 @@ class World:
 
         Spawn rule: uniform in a box of half extents spawn_half_extent around
         target + spawn_center, heading U(-spread, spread) (0 = +x), v = 0, Phi = 0, at least
-        spawn_min_separation from every present robot (rejection sampling, 200 tries).
+        spawn_min_separation from every present robot (rejection sampling, 200 tries). A
+        robot that joins after t = 0 uses join_spawn_center / join_spawn_half_extent where
+        set (nearer the target: the group it joins is already there).
         """
         ini = self.sc.initial
         rp = self.sc.robot
@@ -65,12 +81,16 @@ class World:
             X = np.array([x, 0.0, y, 0.0, math.radians(th_deg), 0.0, v, math.radians(ph_deg)])
             return model.project_to_constraints(X, rp)
         rng = generator(self.seed, KEY_SPAWN, robot)
-        cx = self.target[0] + ini.spawn_center[0]
-        cy = self.target[2] + ini.spawn_center[1]
+        late = self.k > 0
+        center = ini.join_spawn_center if late and ini.join_spawn_center is not None else ini.spawn_center
+        half = (ini.join_spawn_half_extent if late and ini.join_spawn_half_extent is not None
+                else ini.spawn_half_extent)
+        cx = self.target[0] + center[0]
+        cy = self.target[2] + center[1]
         others = [s[[0, 2]] for s in self.robots.values()]
         for _ in range(200):
-            x = cx + rng.uniform(-ini.spawn_half_extent[0], ini.spawn_half_extent[0])
-            y = cy + rng.uniform(-ini.spawn_half_extent[1], ini.spawn_half_extent[1])
+            x = cx + rng.uniform(-half[0], half[0])
+            y = cy + rng.uniform(-half[1], half[1])
             if all(math.hypot(x - o[0], y - o[1]) >= ini.spawn_min_separation for o in others):
                 break
         th = math.radians(rng.uniform(-ini.spawn_heading_spread_deg, ini.spawn_heading_spread_deg))
@@ -84,14 +104,19 @@ class World:
         self.tau[robot] = np.zeros(2)
         self.u_prev[robot] = np.zeros(2)
         self.rng_sensors[robot] = generator(self.seed, KEY_SENSORS, robot)
+        self.rng_radio[robot] = generator(self.seed, KEY_RADIO, robot)
         self.pending[robot] = []
         return X
 
     def remove_robot(self, robot: int) -> None:
-        for d in (self.robots, self.tau, self.u_prev, self.rng_sensors, self.pending):
+        for d in (self.robots, self.tau, self.u_prev, self.rng_sensors, self.rng_radio, self.pending):
             d.pop(robot, None)
         for lst in self.pending.values():
             lst[:] = [r for r in lst if r.sender != robot]
+        for by_receiver in self.in_flight.values():
+            by_receiver.pop(robot, None)
+            for lst in by_receiver.values():
+                lst[:] = [r for r in lst if r.sender != robot]
 
     def ids(self) -> list[int]:
         return sorted(self.robots)
@@ -104,6 +129,11 @@ class World:
         txy = (T[0], T[2])
         n = len(self.robots)
         t, k = self.t, self.k
+        arrived = self.in_flight.pop(k, None) if self.in_flight else None
+        if arrived:
+            for i, recs in arrived.items():
+                if i in self.pending:
+                    self.pending[i] += recs
         out = {}
         for i in self.ids():
             X = self.robots[i].tolist()
@@ -138,15 +168,48 @@ class World:
         xy = {i: (X[0], X[2]) for i, X in ((i, X.tolist()) for i, X in self.robots.items())}
         nw = sensors.RECEPTION_NORMALS
         packets = [(r.robot, (r.theta, r.v, r.phi, r.tau[0], r.tau[1])) for r in by_sender]
+        f = self.sc.radio
+        cuts = [(set(a), set(b)) for t0, t1, a, b in f.partitions if t0 <= self.t < t1]
+        faulty = f.loss > 0.0 or f.max_range_m is not None or bool(cuts)
         for i in self.ids():
             heard = [p for p in packets if p[0] != i]
             if not heard:
                 continue
             # sensors.reception per packet, in sender order; the normals drawn in one call
             w = self.rng_sensors[i].standard_normal(nw * len(heard)).tolist()
-            pending, rx_xy = self.pending[i], xy[i]
+            if f.delay_ticks:
+                pending = self.in_flight.setdefault(self.k + 1 + f.delay_ticks, {}).setdefault(i, [])
+            else:
+                pending = self.pending[i]
+            rx_xy = xy[i]
+            keep = self._survivors(i, [p[0] for p in heard], xy, cuts) if faulty else None
             for n, (j, payload) in enumerate(heard):
-                pending.append(sensors._reception(rx_xy, xy[j], j, payload, w[n * nw : (n + 1) * nw], s))
+                if keep is None or keep[n]:
+                    pending.append(sensors._reception(rx_xy, xy[j], j, payload, w[n * nw : (n + 1) * nw], s))
+            self.radio_delivered += len(heard) if keep is None else sum(keep)
+
+    def _survivors(self, i: int, senders: list[int], xy: dict, cuts: list) -> list[bool]:
+        """Per packet to receiver i (senders in order): True if the radio faults let it through.
+
+        Loss uniforms come from receiver i's radio generator, one per packet (also for a
+        packet that range or a partition removes), drawn only when radio.loss > 0."""
+        f = self.sc.radio
+        lost = self.rng_radio[i].random(len(senders)).tolist() if f.loss > 0.0 else None
+        rx, ry = xy[i]
+        keep = []
+        for n, j in enumerate(senders):
+            if any((i in a and j in b) or (i in b and j in a) for a, b in cuts):
+                cause = "partition"
+            elif f.max_range_m is not None and math.hypot(xy[j][0] - rx, xy[j][1] - ry) > f.max_range_m:
+                cause = "range"
+            elif lost is not None and lost[n] < f.loss:
+                cause = "loss"
+            else:
+                keep.append(True)
+                continue
+            self.radio_lost[cause] += 1
+            keep.append(False)
+        return keep
 
     def step(self, commands: dict[int, tuple[float, float]]) -> None:
         """Actuators then RK4 to t_{k+1}. A missing or non-finite command holds u_{k-1}."""

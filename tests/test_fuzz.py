@@ -1,0 +1,431 @@
+"""Fuzz every decoder: only the boundary error ever escapes (issue 6, STYLE.md 8, 9).
+
+Entry points: `protocol.decode` with every `expect` the nodes pass (the world: JoinRequest,
+Actuate, Radio; an agent: JoinReply, Sense, Clock; the launcher: Truth, Estimate, Stats,
+Clock; the recorder: none) and without one; `mcap_io.message_from_json` (what `hunt report`
+decodes from a recording's raw channels); `scenario.scenario_from_dict` on the scenario a
+JoinReply carries (what an agent builds its Brain from; its boundary error is
+ScenarioError). Inputs: random bytes, msgpack values of every shape, valid messages with a
+field replaced, deleted, added or a nested item broken (NaN, inf, huge arrays, huge ints,
+wrong types), wrong envelopes and schema versions, byte-level mutants of valid encodings,
+JSON texts. Every accepted input must re-encode to a message that decodes to itself.
+
+Each test counts the distinct inputs it fed and checks its share of the >= 100 000 total
+(MIN_INPUTS); hypothesis runs derandomized, so the counts and the inputs are the same on
+every run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import msgpack
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from agent import protocol as P
+from agent.estimate import Reception
+from agent.params import Scenario
+from agent.scenario import ScenarioError, scenario_from_dict, scenario_to_dict
+from tools import mcap_io as M
+
+# per test: hypothesis examples, and the distinct inputs the test must have fed
+MIN_INPUTS = {
+    "bytes": 2_000,
+    "msgpack": 2_000,
+    "mutated": 1_500 * 21,
+    "byte_mutants": 1_500 * 40,
+    "json": 1_500 * 3,
+    "scenario": 1_000,
+}
+TOTAL_INPUTS = 100_000
+MUTANTS_PER_EXAMPLE = 40  # byte-level mutants of one valid encoding per hypothesis example
+STRUCTURED_PER_EXAMPLE = 20  # numpy-drawn field mutants per drawn mutated message
+JSON_MUTANTS_PER_EXAMPLE = 2
+FUZZ_SEED = 20260606  # seed of the numpy generator of the byte-level mutants
+HUGE = P.MAX_ITEMS + 1  # a list longer than the protocol accepts
+
+
+def fuzz_settings(n: int):
+    return settings(
+        max_examples=n,
+        derandomize=True,
+        deadline=None,
+        database=None,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+    )
+
+
+# ---------------------------------------------------------------- valid messages
+
+_REC = Reception(sender=2, rss=9.1, psi=0.3, theta=0.1, v=0.2, phi=0.0, tau1=0.0, tau2=0.1)
+VALID = [
+    P.Sense(robot=1, k=7, t_s=0.35, theta=0.1, v=0.5, phi=-0.2, tau_prev=(0.1, 0.2), u_prev=(0.3, 0.4),
+            camera=(5.0, 0.2), tracer=(1.0, 2.0), receptions=(_REC, _REC), n_alive=4),
+    P.Sense(robot=0, k=0, t_s=0.0, theta=0.0, v=0.0, phi=0.0, tau_prev=(0.0, 0.0), u_prev=(0.0, 0.0),
+            camera=None, tracer=None, receptions=(), n_alive=1),
+    P.Actuate(robot=3, k=12, u=(0.5, -4.0)),
+    P.Radio(robot=2, k=12, theta=1.0, v=0.4, phi=0.1, tau=(0.2, 1.0)),
+    P.Estimate(robot=1, k=3, teammates=(0, 2), rel_pos=((1.0, 2.0), (math.nan, math.nan)),
+               target=(1.0, 0.0, 2.0, 0.0), force=(math.nan, 0.1)),
+    P.Clock(k=20, t_s=1.0, state="running", robots=(0, 1, 2)),
+    P.Truth(k=1, t_s=0.05, robots=(0, 1), states=((0.0,) * 8, (1.0,) * 8), u=((0.0, 0.0), (1.0, 1.0)),
+            tau=((0.0, 0.0), (math.nan, math.nan)), target=(0.0, 0.0, 0.0, 0.0), force=(0.1, 0.2),
+            events=((0.0, 0, "join"), (0.05, 1, "leave"))),
+    P.Stats(rejected=3, late=1, rejected_commands=0, latency_p50_ms=1.5, latency_p99_ms=math.nan,
+            wall_s=2.0, ticks=100),
+    P.LogLine(level="warning", source="agent 3", text="hello"),
+    P.JoinRequest(robot=-1, nonce="abc"),
+    P.JoinRequest(robot=5, nonce="abc"),
+    P.JoinReply(accepted=True, robot=2, reason="", scenario=scenario_to_dict(Scenario()), clock="lockstep"),
+]
+TYPES = list(P.MESSAGE_TYPES.values())
+EXPECTS = [None, *TYPES]
+
+
+def wire(msg) -> dict:
+    """The full wire map of `msg` (envelope and fields), as `encode` packs it."""
+    return msgpack.unpackb(P.encode(msg, seq=5, stamp_ns=123), raw=False)
+
+
+def pack(value) -> bytes:
+    return msgpack.packb(value, use_bin_type=True)
+
+
+def _check_accepted(msg) -> None:
+    """An accepted message is a protocol message that survives encode/decode unchanged."""
+    assert type(msg) in TYPES
+    again = P.encode(msg)
+    assert P.encode(P.decode(again)[0]) == again
+
+
+def decode_everywhere(data) -> None:
+    """Decode `data` as every node does (each expect, and none): only ProtocolError escapes."""
+    for expect in EXPECTS:
+        try:
+            msg, seq, stamp = P.decode(data, expect)
+        except P.ProtocolError:
+            continue
+        assert isinstance(seq, int) and isinstance(stamp, int)
+        if expect is not None:
+            assert type(msg) is expect
+        _check_accepted(msg)
+
+
+# ---------------------------------------------------------------- strategies
+
+SPECIAL = [
+    math.nan, math.inf, -math.inf, -0.0, 1e308, 5e-324, 2**63, -(2**63), 2**64 - 1, -1, 0, True, False,
+    None, "", "x" * 300, b"\x00\xff", [], {}, [math.nan] * 8, [0.0] * HUGE, [[0.0] * 8] * 3,
+    [[0.0, 0.0]] * HUGE, {"a": 1}, [1, "x", None], msgpack.ExtType(7, b"ext"), msgpack.Timestamp(1, 2),
+]
+leaves = (
+    st.none() | st.booleans() | st.integers(min_value=-(2**63), max_value=2**64 - 1)
+    | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=12) | st.binary(max_size=12)
+    | st.sampled_from(SPECIAL)
+)
+values = st.recursive(
+    leaves,
+    lambda inner: st.lists(inner, max_size=8) | st.dictionaries(st.text(max_size=12), inner, max_size=6),
+    max_leaves=24,
+)
+schema_names = st.sampled_from([P.schema_name(t) for t in TYPES] + ["hunt.Nope", "hunt.", "Sense", ""])
+
+
+def _paths(value, prefix=()):
+    """Every path (tuple of keys / indices) into the nested lists and maps of `value`."""
+    out = [prefix]
+    if isinstance(value, dict):
+        for k, v in value.items():
+            out += _paths(v, prefix + (k,))
+    elif isinstance(value, list):
+        for i, v in enumerate(value[:12]):
+            out += _paths(v, prefix + (i,))
+    return out
+
+
+def _replace(value, path, new):
+    if not path:
+        return new
+    head, rest = path[0], path[1:]
+    if isinstance(value, dict):
+        return {**value, head: _replace(value[head], rest, new)}
+    out = list(value)
+    out[head] = _replace(out[head], rest, new)
+    return out
+
+
+def _delete(value, path):
+    head, rest = path[0], path[1:]
+    if rest:
+        return _replace(value, (head,), _delete(value[head], rest))
+    if isinstance(value, dict):
+        return {k: v for k, v in value.items() if k != head}
+    return value[:head] + value[head + 1 :]
+
+
+@st.composite
+def mutated_wire(draw):
+    """The wire map of a valid message with 1-3 mutations anywhere (envelope included)."""
+    d = wire(draw(st.sampled_from(VALID)))
+    for _ in range(draw(st.integers(1, 3))):
+        paths = _paths(d)
+        path = draw(st.sampled_from(paths[1:] if len(paths) > 1 else paths))
+        op = draw(st.sampled_from(["replace", "replace", "delete", "extra", "duplicate"]))
+        if op == "replace" or not path:
+            d = _replace(d, path, draw(values))
+        elif op == "delete":
+            d = _delete(d, path)
+        elif op == "extra":
+            d = {**d, draw(st.text(max_size=8)): draw(values)}
+        else:  # a list one item longer, or a map with an unknown key
+            target = d
+            for p in path[:-1]:
+                target = target[p]
+            parent = target
+            if isinstance(parent, list):
+                d = _replace(d, path[:-1], parent + [parent[path[-1]]])
+            else:
+                d = _replace(d, path[:-1], {**parent, "zz": parent[path[-1]]})
+        if not isinstance(d, dict):
+            break
+    return d
+
+
+# ---------------------------------------------------------------- protocol.decode
+
+
+def test_random_bytes_raise_only_protocol_error():
+    n = [0]
+
+    @fuzz_settings(MIN_INPUTS["bytes"])
+    @given(st.binary(max_size=400))
+    def check(data):
+        decode_everywhere(data)
+        n[0] += 1
+
+    check()
+    for data in (b"", b"\xc1", b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff", b"\x91" * 100_000,
+                 b"\x00" * (P.MAX_BYTES + 1), "not bytes", None, 12):
+        decode_everywhere(data)
+        n[0] += 1
+    assert n[0] >= MIN_INPUTS["bytes"]
+
+
+def test_msgpack_of_any_shape_raises_only_protocol_error():
+    n = [0]
+
+    @fuzz_settings(MIN_INPUTS["msgpack"] // 2)
+    @given(values, schema_names, st.dictionaries(st.text(max_size=12), values, max_size=8))
+    def check(value, schema, fields):
+        decode_everywhere(pack(value))  # any msgpack value
+        # a right-looking envelope around fields of any shape
+        decode_everywhere(pack({"schema": schema, "version": P.SCHEMA_VERSION, "seq": 0, "stamp_ns": 0, **fields}))
+        n[0] += 2
+
+    check()
+    assert n[0] >= MIN_INPUTS["msgpack"]
+
+
+def _structured_mutants(d: dict, rng: np.random.Generator, n: int) -> list[dict]:
+    """n copies of the wire map d, each with one nested value replaced by a SPECIAL one."""
+    paths = _paths(d)[1:] or [()]
+    out = []
+    for _ in range(n):
+        path = paths[int(rng.integers(0, len(paths)))]
+        new = SPECIAL[int(rng.integers(0, len(SPECIAL)))]
+        m = _replace(d, path, new)
+        out.append(m if isinstance(m, dict) else {"schema": m})
+    return out
+
+
+def test_mutated_valid_messages_raise_only_protocol_error():
+    n = [0]
+
+    @fuzz_settings(MIN_INPUTS["mutated"] // (1 + STRUCTURED_PER_EXAMPLE))
+    @given(mutated_wire(), st.integers(0, 2**32 - 1))
+    def check(d, seed):
+        decode_everywhere(pack(d))
+        rng = np.random.default_rng([FUZZ_SEED, seed])
+        for m in _structured_mutants(d, rng, STRUCTURED_PER_EXAMPLE):
+            data = pack(m)
+            for expect in (None, P.MESSAGE_TYPES.get(str(m.get("schema", ""))[5:])):
+                try:
+                    msg, _, _ = P.decode(data, expect)
+                except P.ProtocolError:
+                    continue
+                _check_accepted(msg)
+        n[0] += 1 + STRUCTURED_PER_EXAMPLE
+
+    check()
+    assert n[0] >= MIN_INPUTS["mutated"]
+
+
+def test_envelopes_and_schema_versions_are_refused():
+    """Not random: every message type with each wrong envelope value is refused."""
+    for msg in VALID:
+        d = wire(msg)
+        bad = [("version", v) for v in (0, 2, -1, 2**40, "1", 1.0, True, None)]
+        bad += [("seq", v) for v in (-1, 1.5, "0", True, None)] + [("stamp_ns", v) for v in (1.5, "0", None)]
+        bad += [("schema", v) for v in ("hunt.Nope", P.schema_name(msg)[5:], None, 3, ["hunt.Sense"])]
+        for key, value in bad:
+            data = pack({**d, key: value})
+            for expect in (None, type(msg)):
+                try:
+                    P.decode(data, expect)
+                except P.ProtocolError as exc:
+                    assert f"'{key}'" in str(exc)
+                else:
+                    raise AssertionError(f"{type(msg).__name__} with {key} = {value!r} was accepted")
+
+
+def _byte_mutants(data: bytes, rng: np.random.Generator, n: int) -> list[bytes]:
+    """n byte-level mutants of `data`: flips, overwrites, truncations, insertions, deletions,
+    repeated slices and splices with random bytes."""
+    out = []
+    b = np.frombuffer(data, dtype=np.uint8)
+    for _ in range(n):
+        kind = int(rng.integers(0, 7))
+        m = b.copy()
+        if kind == 0:  # flip bits
+            idx = rng.integers(0, m.size, size=int(rng.integers(1, 4)))
+            m[idx] ^= (1 << rng.integers(0, 8, size=idx.size)).astype(np.uint8)
+        elif kind == 1:  # overwrite bytes with random / boundary values
+            idx = rng.integers(0, m.size, size=int(rng.integers(1, 4)))
+            m[idx] = rng.choice([0x00, 0x7F, 0x80, 0xC0, 0xC1, 0xCB, 0xDC, 0xDD, 0xDE, 0xDF, 0xFF], size=idx.size)
+        mb = m.tobytes()
+        if kind == 2:
+            mb = mb[: int(rng.integers(0, len(mb)))]
+        elif kind == 3:
+            at = int(rng.integers(0, len(mb) + 1))
+            mb = mb[:at] + rng.bytes(int(rng.integers(1, 9))) + mb[at:]
+        elif kind == 4:
+            at = int(rng.integers(0, len(mb)))
+            mb = mb[:at] + mb[at + int(rng.integers(1, 9)) :]
+        elif kind == 5:
+            a = int(rng.integers(0, len(mb)))
+            mb = mb[:a] + mb[a : a + int(rng.integers(1, 32))] * int(rng.integers(2, 5)) + mb[a:]
+        elif kind == 6:
+            mb = mb + rng.bytes(int(rng.integers(1, 16)))
+        out.append(mb)
+    return out
+
+
+def test_byte_mutants_of_valid_encodings_raise_only_protocol_error():
+    n = [0]
+    encodings = [P.encode(m, seq=1, stamp_ns=2) for m in VALID]
+
+    @fuzz_settings(MIN_INPUTS["byte_mutants"] // MUTANTS_PER_EXAMPLE)
+    @given(st.integers(0, len(encodings) - 1), st.integers(0, 2**32 - 1))
+    def check(which, seed):
+        rng = np.random.default_rng([FUZZ_SEED, seed])
+        data = encodings[which]
+        expect = type(VALID[which])
+        for m in _byte_mutants(data, rng, MUTANTS_PER_EXAMPLE):
+            for e in (None, expect):  # the receiver's expect and the recorder's (none)
+                try:
+                    msg, _, _ = P.decode(m, e)
+                except P.ProtocolError:
+                    continue
+                _check_accepted(msg)
+            n[0] += 1
+
+    check()
+    assert n[0] >= MIN_INPUTS["byte_mutants"]
+
+
+@given(st.sampled_from(VALID), st.integers(0, 2**63 - 1), st.integers(-(2**63), 2**63 - 1))
+@fuzz_settings(300)
+def test_valid_messages_round_trip(msg, seq, stamp):
+    got, s, t = P.decode(P.encode(msg, seq, stamp), type(msg))
+    assert (s, t) == (seq, stamp)
+    assert P.encode(got) == P.encode(msg)  # equal, NaN included (same float64 bits)
+
+
+# ---------------------------------------------------------------- recordings: raw channels (JSON)
+
+
+def _json_text(value) -> bytes:
+    return json.dumps(M._null_nan(value) if isinstance(value, (dict, list)) else value,
+                      allow_nan=True, default=repr).encode("utf-8", "surrogatepass")
+
+
+def _from_json(schema, data) -> None:
+    try:
+        msg = M.message_from_json(schema, data)
+    except P.ProtocolError:
+        return
+    _check_accepted(msg)
+
+
+def test_recording_json_raises_only_protocol_error():
+    n = [0]
+    specials = [b"", b"null", b"[]", b"NaN", b'{"robot": ' + b"9" * 5000 + b"}", b'{"robot": 1' + b"0" * 30 + b"}",
+                b'{"source": "\\ud800"}', b"[" * 50_000 + b"]" * 50_000, b'{"u": ' + b"[" * 2_000 + b"]" * 2_000 + b"}",
+                b'{"target": [Infinity, -Infinity, NaN, 1e999]}', b"\xff\xfe\x00"]
+
+    @fuzz_settings(MIN_INPUTS["json"] // (1 + JSON_MUTANTS_PER_EXAMPLE))
+    @given(schema_names, mutated_wire() | values, st.integers(0, 2**32 - 1), st.sampled_from(specials))
+    def check(schema, value, seed, special):
+        text = _json_text({k: v for k, v in value.items() if k not in P.ENVELOPE} if isinstance(value, dict) else value)
+        _from_json(schema, text)
+        rng = np.random.default_rng([FUZZ_SEED, seed])
+        for m in _byte_mutants(text or b" ", rng, JSON_MUTANTS_PER_EXAMPLE - 1):
+            _from_json(schema, m)
+        _from_json(schema, special)
+        n[0] += 1 + JSON_MUTANTS_PER_EXAMPLE
+
+    check()
+    for msg in VALID:  # the raw channels hold exactly this JSON: it decodes back to the message
+        assert P.encode(M.message_from_json(P.schema_name(msg), M.message_json(msg))) == P.encode(msg)
+    assert n[0] >= MIN_INPUTS["json"]
+
+
+# ---------------------------------------------------------------- the scenario of a JoinReply
+
+
+@st.composite
+def mutated_scenario(draw):
+    d = scenario_to_dict(Scenario())
+    for _ in range(draw(st.integers(1, 3))):
+        path = draw(st.sampled_from(_paths(d)[1:]))
+        op = draw(st.sampled_from(["replace", "replace", "delete", "extra"]))
+        if op == "replace":
+            d = _replace(d, path, draw(values))
+        elif op == "delete":
+            d = _delete(d, path)
+        else:
+            d = {**d, draw(st.text(max_size=8)): draw(values)}
+        if not isinstance(d, dict):
+            break
+    return d
+
+
+def test_join_reply_scenarios_raise_only_scenario_error():
+    """What an agent does with a JoinReply: decode it, then scenario_from_dict its scenario
+    (agent/node.py refuses to join on ScenarioError)."""
+    n = [0]
+    base = wire(VALID[-1])
+
+    @fuzz_settings(MIN_INPUTS["scenario"])
+    @given(mutated_scenario())
+    def check(sc):
+        try:
+            reply, _, _ = P.decode(pack({**base, "scenario": sc}), P.JoinReply)
+        except P.ProtocolError:
+            n[0] += 1
+            return
+        try:
+            scenario_from_dict(reply.scenario)
+        except ScenarioError:
+            pass
+        n[0] += 1
+
+    check()
+    assert n[0] >= MIN_INPUTS["scenario"]
+
+
+def test_minimum_counts_add_up_to_the_issue_bar():
+    assert sum(MIN_INPUTS.values()) >= TOTAL_INPUTS

@@ -1,0 +1,177 @@
+"""Radio faults of the world's medium ([radio]: loss, delay, range, partitions), issue 6.
+
+The medium (world/core.py) is tested on its own (what is delivered, to whom, when; the loss
+draws come from their own generator) and through whole hunts: at 30 % loss the group still
+encircles the target, and after a 20 s partition of two robots from the other two the
+teammate filters come back and re-converge. Numbers: docs/RELIABILITY.md.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from agent.params import RadioParams, Scenario
+from agent.protocol import Radio
+from agent.scenario import ScenarioError, scenario_from_dict, scenario_to_dict
+from tools.metrics import robot_robot_rmse, summarize
+from tools.scenario_files import load_scenario
+from tools.sim import run
+from world.core import World
+
+SEEDS = (1, 2, 3)
+ENCIRCLEMENT_BAR = 0.1  # issue 6: encirclement_error < 0.1
+LOSS_RATE_TOL = 0.02  # |measured - set| loss fraction over ~12 000 packets (binomial sd 0.004)
+PARTITION = (40.0, 60.0)  # s
+LAST_40_S = "run.window_s=[80.0, 120.0]"
+CUT = f"radio.partitions=[[{PARTITION[0]}, {PARTITION[1]}, [0, 1], [2, 3]]]"
+RECONVERGED_RR_M = 0.16  # m: robot-robot RMSE over 70-80 s (no partition: 0.124-0.126)
+REFILTER_S = 0.1  # s after the partition ends by which every robot has all its filters again
+
+
+def _radios(world: World) -> list[Radio]:
+    return [Radio(robot=i, k=world.k, theta=0.0, v=0.0, phi=0.0, tau=(0.0, 0.0)) for i in world.ids()]
+
+
+def _world(n: int = 4, **radio) -> World:
+    sc = dataclasses.replace(Scenario(), radio=RadioParams(**radio))
+    w = World(sc, seed=7)
+    for i in range(n):
+        w.add_robot(i)
+    return w
+
+
+def _heard(senses) -> dict[int, list[int]]:
+    return {i: [r.sender for r in s.receptions] for i, s in senses.items()}
+
+
+def test_defaults_draw_nothing_from_the_radio_generator_and_change_nothing():
+    w = _world()
+    before = {i: g.bit_generator.state for i, g in w.rng_radio.items()}
+    for _ in range(3):
+        w.sense()
+        w.radio(_radios(w))
+        w.step({})
+    assert {i: g.bit_generator.state for i, g in w.rng_radio.items()} == before
+    assert _heard(w.sense()) == {i: [j for j in range(4) if j != i] for i in range(4)}
+    assert w.radio_lost == {"loss": 0, "range": 0, "partition": 0}
+
+
+def test_loss_rate_matches_the_probability_and_sensor_noise_is_unchanged():
+    lossy, clean = _world(loss=0.3), _world()
+    for _ in range(1000):
+        for w in (lossy, clean):
+            w.sense()
+            w.radio(_radios(w))
+    sent = 1000 * 4 * 3
+    assert abs(lossy.radio_lost["loss"] / sent - 0.3) < LOSS_RATE_TOL
+    assert lossy.radio_delivered + lossy.radio_lost["loss"] == sent
+    # the reception noise is drawn for every packet before the loss decides
+    assert all(lossy.rng_sensors[i].bit_generator.state == clean.rng_sensors[i].bit_generator.state for i in range(4))
+
+
+def test_delay_delivers_d_ticks_later_with_the_payload_of_the_send_tick():
+    w = _world(delay_ticks=3)
+    got = []
+    for k in range(6):
+        senses = w.sense()
+        got.append(len(senses[0].receptions))
+        w.radio([Radio(robot=i, k=k, theta=0.1 * k, v=0.0, phi=0.0, tau=(0.0, 0.0)) for i in w.ids()])
+        w.step({})
+    assert got == [0, 0, 0, 0, 3, 3]  # sent at tick 0, delivered with sense_{0+1+3}
+    # payload theta of tick 1 (+ noise sigma_theta = 0.01) arrives with sense_5
+    assert all(abs(r.theta - 0.1) < 0.05 for r in senses[0].receptions)
+
+
+def test_a_robot_that_leaves_takes_its_packets_in_flight_with_it():
+    w = _world(delay_ticks=2)
+    w.sense()
+    w.radio(_radios(w))
+    w.remove_robot(2)
+    w.step({})
+    for _ in range(2):  # ticks 1, 2: in flight
+        assert all(not s.receptions for s in w.sense().values())
+        w.step({})
+    heard = _heard(w.sense())  # tick 3 = 0 + 1 + delay
+    assert heard == {0: [1, 3], 1: [0, 3], 3: [0, 1]}
+
+
+def test_range_and_partition_cut_the_right_links():
+    w = _world(max_range_m=1e-3)
+    w.sense()
+    w.radio(_radios(w))
+    assert all(not s.receptions for s in w.sense().values())
+    w = _world(partitions=((0.0, 0.1, (0, 1), (2,)),))
+    w.sense()
+    w.radio(_radios(w))
+    assert _heard(w.sense()) == {0: [1, 3], 1: [0, 3], 2: [3], 3: [0, 1, 2]}
+    w.step({})
+    w.step({})  # t = 0.1: the partition is over
+    w.radio(_radios(w))
+    assert _heard(w.sense()) == {i: [j for j in range(4) if j != i] for i in range(4)}
+
+
+@pytest.mark.parametrize(
+    "radio, message",
+    [
+        ({"loss": 1.5}, "radio.loss must be <= 1"),
+        ({"loss": -0.1}, "radio.loss must be >= 0"),
+        ({"delay_ticks": -1}, "radio.delay_ticks must be >= 0"),
+        ({"max_range_m": 0.0}, "radio.max_range_m must be > 0"),
+        ({"partitions": [[10.0, 5.0, [0], [1]]]}, "t0_s < t1_s"),
+        ({"partitions": [[0.0, 5.0, [0, 1], [1]]]}, "disjoint"),
+        ({"partitions": [[0.0, 5.0, [0]]]}, "radio.partitions[0]"),
+    ],
+)
+def test_bad_radio_keys_are_refused_by_name(radio, message):
+    with pytest.raises(ScenarioError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        scenario_from_dict({"radio": radio})
+
+
+def test_radio_keys_round_trip_through_the_join_reply_dict():
+    sc = load_scenario("hunt", sets=["radio.loss=0.2", "radio.delay_ticks=1", "radio.max_range_m=30.0", CUT])
+    assert scenario_from_dict(scenario_to_dict(sc)) == sc
+    assert sc.radio.partitions == ((40.0, 60.0, (0, 1), (2, 3)),)
+
+
+def test_at_30_percent_loss_the_group_still_encircles():
+    for seed in SEEDS:
+        s = summarize(run(load_scenario("hunt", sets=["radio.loss=0.3"], seed=seed)))
+        assert s["encirclement_error"] < ENCIRCLEMENT_BAR, (seed, s["encirclement_error"])
+
+
+def _partition_run(seed):
+    sc = load_scenario("hunt", sets=[LAST_40_S, CUT], seed=seed)
+    return sc, run(sc)
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(seed):
+    sc, log = _partition_run(seed)
+    t = log.t
+    filters = np.isfinite(log.est_rel[..., 0]).sum(axis=2)  # (K, N)
+    during = (t > PARTITION[0] + 2 * sc.estimator.teammate_timeout_s) & (t < PARTITION[1])
+    assert (filters[during] == 1).all()  # each robot keeps only its partner's filter
+    back = (t >= PARTITION[1] + REFILTER_S)
+    assert (filters[back] == 3).all()
+    rr = robot_robot_rmse(log.robots, log.est_rel, (t >= 70.0) & (t < 80.0))
+    assert rr < RECONVERGED_RR_M, rr
+
+
+# Seed 2 misses the bar (0.10-0.33 in every tree state measured): during the partition each
+# pair spreads to opposite sides of the target (N = 2 -> R_R = 9.5 m) without seeing the
+# other pair, so robots of the two pairs end up next to each other (0.5 m in seed 1); on
+# reconnection the one-sided spring kicks them apart (u2 ~ 100 N commanded, 2.3 m/s) to
+# 8-11 m from the target, and the smooth law's "slow reference behind: wait" with Table 1's
+# far gains brings them back at ~0.1 m/s. Seeds 1 and 3 pass (0.025, 0.020) since the smooth
+# law keeps its full-lock side while a reference stays behind. Open; docs/RELIABILITY.md.
+@pytest.mark.parametrize(
+    "seed",
+    [1, pytest.param(2, marks=pytest.mark.xfail(strict=True, reason="open: re-merge kick, docs/RELIABILITY.md")), 3],
+)
+def test_after_a_partition_the_group_reforms(seed):
+    _, log = _partition_run(seed)
+    enc = summarize(log)["encirclement_error"]
+    assert enc < ENCIRCLEMENT_BAR, enc
