@@ -61,6 +61,9 @@ class AgentNode:
         self.world_timeout_s = world_timeout_s
         self.inbox: queue.Queue = queue.Queue()
         self.rejected = 0
+        self.rejoins = 0  # times the world dropped this robot and took it back
+        self.brain = None
+        self.brain_errors = 0  # sense messages the estimator/controller raised on (counted in rejected)
         self.seq = 0
         self.last_k = -1
         self.stop = threading.Event()
@@ -90,8 +93,10 @@ class AgentNode:
         if sample.kind == zenoh.SampleKind.DELETE:
             self.inbox.put((_WORLD_GONE, "", b""))
 
-    def join(self, session) -> P.JoinReply | None:
-        req = P.encode(P.JoinRequest(robot=self.requested, nonce=f"{os.getpid()}-{uuid.uuid4().hex[:8]}"))
+    def join(self, session, robot: int | None = None) -> P.JoinReply | None:
+        """Ask the world for a body (id `robot`, default the one asked on the command line)."""
+        robot = self.requested if robot is None else robot
+        req = P.encode(P.JoinRequest(robot=robot, nonce=f"{os.getpid()}-{uuid.uuid4().hex[:8]}"))
         deadline = time.monotonic() + self.join_timeout_s
         announced = False
         while not self.stop.is_set():
@@ -147,7 +152,7 @@ class AgentNode:
         except ScenarioError as exc:
             log(self.robot, f"error: the world sent a scenario this build cannot read: {exc}")
             return EXIT_REFUSED
-        brain = Brain(sc, self.robot)
+        self.brain = Brain(sc, self.robot)
         block = zenoh.CongestionControl.BLOCK  # a lost command would stall or skew the run
         pub_act = session.declare_publisher(P.key_robot(run, self.robot, "actuate"), congestion_control=block)
         pub_radio = session.declare_publisher(P.key_robot(run, self.robot, "radio"), congestion_control=block)
@@ -164,7 +169,15 @@ class AgentNode:
                 self.rejected += 1
                 return
             self.last_k = sense.k
-            act, radio, est = brain.step(sense)
+            try:
+                act, radio, est = self.brain.step(sense)
+            except (ArithmeticError, ValueError) as exc:  # decoded, yet poison for the filters
+                self.rejected += 1
+                self.brain_errors += 1
+                if self.brain_errors == 1:
+                    log(self.robot, f"error: tick {sense.k} dropped, the estimator failed on it: "
+                        f"{type(exc).__name__}: {exc}")
+                return
             now = time.time_ns()
             self.seq += 1
             pub_act.put(P.encode(act, self.seq, now))
@@ -198,6 +211,21 @@ class AgentNode:
                     if clock.state == "done":
                         log(self.robot, f"run '{run}' is done at t = {clock.t_s:g} s")
                         break
+                    if (clock.state == "running" and self.robot not in clock.robots
+                            and self.last_k >= 0 and clock.k > self.last_k + 1):
+                        # the world dropped us (missed deadlines: hung, stopped, starved): ask
+                        # to come back with the same id and start from fresh filters
+                        log(self.robot, f"the world dropped this robot (t = {clock.t_s:g} s, last tick "
+                            f"{self.last_k}); re-joining")
+                        again = self.join(session, self.robot)
+                        if again is None or not again.accepted:
+                            why = "no answer" if again is None else again.reason
+                            log(self.robot, f"the world did not take this robot back ({why}); leaving")
+                            break
+                        with self.lock:
+                            self.brain = Brain(sc, self.robot)
+                        self.rejoins += 1
+                        log(self.robot, f"re-joined run '{run}' as robot {self.robot}")
                 elif kind == _WORLD_GONE:
                     log(self.robot, "error: the world left the run (its liveliness token vanished); exiting")
                     status = EXIT_WORLD_LOST
@@ -205,7 +233,7 @@ class AgentNode:
         finally:
             self.step = None
             # final counts on hunt/<run>/robot/<id>/stats (tests and the recorder read them)
-            stats = P.Stats(self.rejected, 0, brain.nonfinite_commands, math.nan, math.nan, math.nan, self.last_k + 1)
+            stats = P.Stats(self.rejected, 0, self.brain.nonfinite_commands, math.nan, math.nan, math.nan, self.last_k + 1)
             session.put(P.key_robot(run, self.robot, "stats"), P.encode(stats, self.seq + 1, time.time_ns()))
             token.undeclare()
             for s in subs:

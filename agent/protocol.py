@@ -31,6 +31,8 @@ SCHEMA_VERSION = 1
 MAX_ITEMS = 4096  # longest list accepted in any field (robots, receptions, teammates)
 MAX_BYTES = 4 * 1024 * 1024  # largest message accepted
 MAX_ROBOT_ID = 1_000_000
+MAX_ABS = 1e9  # largest magnitude of any float field (positions, speeds, torques, angles, times)
+MAX_RSS_DB = 1000.0  # received signal strength: the filters take exp(rss / alpha) of it
 
 
 class ProtocolError(ValueError):
@@ -223,9 +225,26 @@ def to_wire(msg) -> dict:
     return {f.name: _plain(getattr(msg, f.name)) for f in dataclasses.fields(msg)}
 
 
+_FIELD_NAMES = {cls: tuple(f.name for f in dataclasses.fields(cls)) for cls in MESSAGE_TYPES.values()}
+_SCHEMA_NAMES = {cls: schema_name(cls) for cls in MESSAGE_TYPES.values()}
+_RECEPTION_FIELDS = tuple(f.name for f in dataclasses.fields(Reception))
+
+
+def _wire_value(value):
+    """`_plain` for encode: msgpack packs tuples as arrays itself, so only Reception packets
+    (and containers holding them) are rewritten. The bytes equal packb of `_plain(value)`."""
+    if type(value) is tuple and value and type(value[0]) is Reception:
+        return [[r.sender, r.rss, r.psi, r.theta, r.v, r.phi, r.tau1, r.tau2] for r in value]
+    if isinstance(value, Reception):
+        return _plain(value)
+    return value  # only Sense.receptions holds Reception packets
+
+
 def encode(msg, seq: int = 0, stamp_ns: int = 0) -> bytes:
-    body = {"schema": schema_name(msg), "version": SCHEMA_VERSION, "seq": int(seq), "stamp_ns": int(stamp_ns)}
-    body.update(to_wire(msg))
+    cls = type(msg)
+    body = {"schema": _SCHEMA_NAMES[cls], "version": SCHEMA_VERSION, "seq": int(seq), "stamp_ns": int(stamp_ns)}
+    for name in _FIELD_NAMES[cls]:
+        body[name] = _wire_value(getattr(msg, name))
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -240,6 +259,8 @@ def _fail(path: str, what: str, value) -> ProtocolError:
 
 
 def _float(v, path, nan_ok=False) -> float:
+    if type(v) is float and -MAX_ABS <= v <= MAX_ABS and path not in _RANGES:  # fast path
+        return v
     if isinstance(v, bool) or not isinstance(v, (float, int)):
         raise _fail(path, "expected a number", v)
     f = float(v)
@@ -247,6 +268,8 @@ def _float(v, path, nan_ok=False) -> float:
         raise _fail(path, "expected a finite number", v)
     if nan_ok and math.isinf(f):
         raise _fail(path, "expected a finite number or NaN", v)
+    if abs(f) > MAX_ABS:
+        raise _fail(path, f"magnitude above {MAX_ABS:g}", v)
     lo_hi = _RANGES.get(path)
     if lo_hi is not None and not (lo_hi[0] <= f <= lo_hi[1]):
         raise _fail(path, f"out of range [{lo_hi[0]}, {lo_hi[1]}]", v)
@@ -273,6 +296,14 @@ def _list(v, path, n: int | None = None) -> list:
 
 
 def _floats(v, path, n, nan_ok=False) -> tuple[float, ...]:
+    # fast path: a list of n floats within +-MAX_ABS (NaN fails the comparison); anything
+    # else takes the checking path below, which names the offending item
+    if type(v) is list and (n is None or len(v) == n) and len(v) <= MAX_ITEMS:
+        for x in v:
+            if type(x) is not float or not -MAX_ABS <= x <= MAX_ABS:
+                break
+        else:
+            return tuple(v)
     return tuple(_float(x, f"{path}[{i}]", nan_ok) for i, x in enumerate(_list(v, path, n)))
 
 
@@ -287,11 +318,20 @@ def _str(v, path, choices=None, max_len=256) -> str:
 
 
 def _reception(v, path) -> Reception:
+    if type(v) is list and len(v) == 8 and type(v[0]) is int and v[0] >= 0:  # fast path
+        for x in v[1:]:
+            if type(x) is not float or not -MAX_ABS <= x <= MAX_ABS:
+                break
+        else:
+            if -MAX_RSS_DB <= v[1] <= MAX_RSS_DB:
+                return Reception(*v)
     items = _list(v, path, 8)
     sender = _int(items[0], f"{path}[0]")
     if sender < 0:
         raise _fail(f"{path}[0]", "sender id must be >= 0", sender)
     f = [_float(x, f"{path}[{i + 1}]") for i, x in enumerate(items[1:])]
+    if not -MAX_RSS_DB <= f[0] <= MAX_RSS_DB:
+        raise _fail(f"{path}[1]", f"signal strength outside +-{MAX_RSS_DB:g} dB", f[0])
     return Reception(sender, *f)
 
 

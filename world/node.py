@@ -17,7 +17,6 @@ reach the physics (protocol.decode refuses them; World.step holds the last comma
 from __future__ import annotations
 
 import math
-import queue
 import signal
 import sys
 import threading
@@ -61,9 +60,12 @@ class Membership:
         self.tokens: set[int] = set()  # ids whose liveliness token is up
         self.gone: set[int] = set()  # tokens that vanished since the last tick
         self.dropped: set[int] = set()  # dropped for missed deadlines: ignored until they re-join
+        self.retired: set[int] = set()  # removed by the scenario's schedule: never taken back
 
     def assign(self, requested: int) -> tuple[int | None, str]:
         with self.lock:
+            if requested in self.retired:
+                return None, f"robot id {requested} was removed by the run's schedule"
             if requested >= 0:
                 if requested in self.dropped:  # a dropped robot asking to come back
                     self.dropped.discard(requested)
@@ -74,7 +76,7 @@ class Membership:
                 self.assigned.add(requested)
                 return requested, ""
             rid = 0
-            while rid in self.assigned:
+            while rid in self.assigned or rid in self.retired:
                 rid += 1
             self.assigned.add(rid)
             return rid, ""
@@ -96,6 +98,11 @@ class Membership:
             if robot in self.tokens:
                 self.dropped.add(robot)
 
+    def retire(self, robot: int) -> None:
+        with self.lock:
+            self.retired.add(robot)
+            self.assigned.add(robot)  # ids are not reused (tools.sim never reuses one)
+
     def any_alive(self, robots: set[int]) -> bool:
         with self.lock:
             return bool(robots & self.tokens)
@@ -104,7 +111,7 @@ class Membership:
         """(live tokens that may have a body, tokens gone since the last call)."""
         with self.lock:
             gone, self.gone = self.gone, set()
-            return self.tokens - self.dropped, gone
+            return self.tokens - self.dropped - self.retired, gone
 
 
 class WorldNode:
@@ -115,7 +122,6 @@ class WorldNode:
         self.start_timeout_s, self.rate = start_timeout_s, rate
         self.world = World(sc)
         self.members = Membership()
-        self.inbox: queue.Queue = queue.Queue()
         self.stop = threading.Event()
         self._rejected = 0
         self._count_lock = threading.Lock()
@@ -126,6 +132,16 @@ class WorldNode:
         self.latency_s: list[float] = []
         self.seq = 0
         self.scenario_dict = scenario_to_dict(sc)
+        self._sched = sorted(sc.schedule.events, key=lambda e: e[0])  # as tools.sim orders them
+        # the tick being collected, filled by the actuate/radio callbacks (see _on_robot_msg)
+        self._tick_lock = threading.Lock()
+        self._tick_k = -1
+        self._need: set[int] = set()
+        self._live: set[int] = set()  # robots of the open (or last) tick: who may send
+        self._commands: dict[int, tuple[float, float]] = {}
+        self._radios: dict[int, P.Radio] = {}
+        self._sent_at = 0.0
+        self._complete = threading.Event()
 
     def reject(self) -> None:
         with self._count_lock:  # callbacks and the tick loop both count
@@ -163,14 +179,93 @@ class WorldNode:
             return
         self.members.token(rid, sample.kind == zenoh.SampleKind.PUT)
 
-    def _on_robot_msg(self, sample) -> None:
-        self.inbox.put((time.monotonic(), str(sample.key_expr), sample.payload.to_bytes()))
+    def _on_actuate(self, sample) -> None:
+        self._on_robot_msg(sample, P.Actuate)
+
+    def _on_radio(self, sample) -> None:
+        self._on_robot_msg(sample, P.Radio)
+
+    def _on_robot_msg(self, sample, kind: type) -> None:
+        """Decode and file an actuate or radio message for the tick being collected, on the
+        zenoh thread that delivers it; wake the tick loop once when the tick is complete
+        (one thread hop per tick instead of one per message)."""
+        t_rx = time.monotonic()
+        key = str(sample.key_expr)
+        try:
+            msg, _, _ = P.decode(sample.payload.to_bytes(), kind)
+        except P.ProtocolError:
+            self.reject()
+            return
+        rid = P.robot_from_key(key)
+        with self._tick_lock:
+            k = self._tick_k
+            if rid is None or msg.robot != rid or rid not in self._live:
+                bad = True  # impersonation, unknown robot, or not live
+            elif msg.k != k:
+                bad = msg.k > k  # from the future: rejected; from the past: late
+                if not bad and kind is P.Actuate:
+                    self.late += 1  # a command that arrived after its tick
+            else:
+                bad = False
+                if kind is P.Actuate:
+                    self._commands[rid] = msg.u
+                    self.latency_s.append(t_rx - self._sent_at)
+                else:
+                    self._radios[rid] = msg
+                if len(self._commands) == len(self._need) == len(self._radios) and self._need:
+                    self._complete.set()
+        if bad:
+            self.reject()
+
+    def _open_tick(self, k: int, live: list[int]) -> None:
+        """Start collecting tick k: called before its sense messages leave."""
+        with self._tick_lock:
+            self._tick_k = k
+            self._need = set(live)
+            self._live = set(live)
+            self._commands, self._radios = {}, {}
+            self._complete.clear()
+            if not live:
+                self._complete.set()
 
     # ------------------------------------------------------------ tick loop
-    def _membership_at_tick(self) -> list[tuple[float, int, str]]:
+    def _scheduled_at(self, k: int) -> list[tuple[float, str, int]]:
+        """[schedule] events due at tick k (t_ev <= t_k, as tools.sim applies them)."""
+        t = k * self.sc.run.dt_s
+        due = []
+        while self._sched and self._sched[0][0] <= t + 1e-9:
+            due.append(self._sched.pop(0))
+        return due
+
+    def _await_joins(self, n: int, k: int, live: list[int], pub_clock) -> None:
+        """Lockstep: hold tick k until n new robots have a liveliness token (the launcher
+        starts their agents when it sees this "waiting" clock), at most start_timeout_s."""
+        deadline = time.monotonic() + self.start_timeout_s
+        log(f"t = {k * self.sc.run.dt_s:g} s: scheduled join of {n} robot(s); waiting for them")
+        while not self.stop.is_set():
+            with self.members.lock:
+                new = (self.members.tokens - self.members.dropped - self.members.retired) - set(self.world.robots)
+            if len(new) >= n:
+                return
+            if time.monotonic() > deadline:
+                log(f"scheduled join: only {len(new)} of {n} robot(s) arrived within "
+                    f"{self.start_timeout_s:g} s; going on without them")
+                return
+            pub_clock.put(P.encode(P.Clock(k, k * self.sc.run.dt_s, "waiting", tuple(live))))
+            time.sleep(0.01)
+
+    def _membership_at_tick(self, leaves: tuple[int, ...] = ()) -> list[tuple[float, int, str]]:
         tokens, gone = self.members.snapshot()
         t = self.world.t
         out = []
+        for rid in leaves:  # scheduled leaves: removed now; the launcher ends its agent
+            if rid in self.world.robots:
+                log(f"t = {t:g} s: scheduled leave of robot {rid}")
+                self.world.remove_robot(rid)
+                self.misses.pop(rid, None)
+                self.members.retire(rid)
+                tokens.discard(rid)
+                out.append((t, rid, "leave"))
         for rid in sorted(self.to_drop):
             if rid in self.world.robots:
                 out.append(self._drop(rid, f"missed {self.max_misses} deadlines in a row"))
@@ -195,47 +290,26 @@ class WorldNode:
         self.members.drop(rid)
         return (self.world.t, rid, "leave")
 
-    def _collect(self, k: int, live: list[int], until: float, wait_all: bool, sent_at: float):
-        """Actuate and radio of tick k from the live robots, until all arrived (lockstep) or
-        the wall-clock time `until`."""
-        commands: dict[int, tuple[float, float]] = {}
-        radios: dict[int, P.Radio] = {}
-        need = set(live)
+    def _collect(self, until: float, wait_all: bool):
+        """Actuate and radio of the open tick from the live robots, until all arrived
+        (lockstep) or the wall-clock time `until`. Returns (commands, radios) and closes the
+        tick: anything for it that arrives later counts as late."""
         while True:
-            if wait_all:
-                waiting = need - (set(commands) & set(radios))
-                if waiting and not self.members.any_alive(waiting):
-                    break  # the robots still missing are gone (token vanished): don't wait
-                if not waiting:
-                    break
             timeout = until - time.monotonic()
             if timeout <= 0:
                 break
-            try:
-                t_rx, key, data = self.inbox.get(timeout=min(timeout, 0.02))
-            except queue.Empty:
-                continue
-            rid = P.robot_from_key(key)
-            topic = key.rsplit("/", 1)[-1]
-            try:
-                msg, _, _ = P.decode(data, P.Actuate if topic == "actuate" else P.Radio)
-            except P.ProtocolError:
-                self.reject()
-                continue
-            if rid is None or msg.robot != rid or rid not in need:
-                self.reject()  # impersonation, unknown robot, or not live
-                continue
-            if msg.k != k:
-                if msg.k < k:
-                    self.late += topic == "actuate"  # a command that arrived after its tick
-                else:
-                    self.reject()
-                continue
-            if topic == "actuate":
-                commands[rid] = msg.u
-                self.latency_s.append(t_rx - sent_at)
-            else:
-                radios[rid] = msg
+            if self._complete.wait(min(timeout, 0.02)):
+                break
+            if wait_all:
+                with self._tick_lock:
+                    waiting = self._need - (set(self._commands) & set(self._radios))
+                if waiting and not self.members.any_alive(waiting):
+                    break  # the robots still missing are gone (token vanished): don't wait
+        with self._tick_lock:
+            commands, radios = self._commands, self._radios
+            self._commands, self._radios = {}, {}
+            self._tick_k += 1  # closed: later arrivals for it are late, not filed
+            self._need = set()
         return commands, radios
 
     def serve(self) -> int:
@@ -257,8 +331,8 @@ class WorldNode:
         decl = [
             session.declare_queryable(P.key_world(run, "join"), self._on_join),
             session.liveliness().declare_subscriber(P.key_alive(run, "*"), self._on_alive, history=True),
-            session.declare_subscriber(P.key_robot(run, "*", "actuate"), self._on_robot_msg),
-            session.declare_subscriber(P.key_robot(run, "*", "radio"), self._on_robot_msg),
+            session.declare_subscriber(P.key_robot(run, "*", "actuate"), self._on_actuate),
+            session.declare_subscriber(P.key_robot(run, "*", "radio"), self._on_radio),
         ]
         block = zenoh.CongestionControl.BLOCK  # never drop a tick's messages silently
         pub_clock = session.declare_publisher(P.key_world(run, "clock"), congestion_control=block)
@@ -284,12 +358,18 @@ class WorldNode:
             period = dt / self.rate if self.clock == "realtime" else None
             clock_every = max(1, round(1.0 / dt))  # the clock once per simulated second
             t0_wall = time.monotonic()
+            pending_truth = None  # (Truth, seq, stamp) of the last tick, sent during the next
             log(f"run '{run}': starting, {steps} ticks of {dt:g} s")
             for k in range(steps + 1):
                 if self.stop.is_set():
                     log("stopped by signal")
                     return EXIT_STOPPED
-                events = self._membership_at_tick()
+                due = self._scheduled_at(k)
+                joins = sum(1 for e in due if e[1] == "join")
+                if joins and self.clock == "lockstep":
+                    # at k = 0 no body exists yet: the initial robots count as new too
+                    self._await_joins(joins + (sc.run.robots if k == 0 else 0), k, w.ids(), pub_clock)
+                events = self._membership_at_tick(tuple(e[2] for e in due if e[1] == "leave"))
                 for _, rid, kind in events:
                     if kind == "leave" and rid in sense_pubs:
                         sense_pubs.pop(rid).undeclare()
@@ -300,49 +380,59 @@ class WorldNode:
                             P.key_robot(run, rid, "sense"), congestion_control=block
                         )
                 senses = w.sense()
+                self._open_tick(k, live)  # before the first sense leaves
                 sent_at = time.monotonic()
+                self._sent_at = sent_at
                 now_ns = time.time_ns()
                 self.seq += 1
                 for rid in live:
                     sense_pubs[rid].put(P.encode(senses[rid], self.seq, now_ns))
-                if k % clock_every == 0 or events:  # sense carries k and t every tick
+                if k % clock_every == 0 or events or due:  # sense carries k and t every tick
                     pub_clock.put(P.encode(P.Clock(k, w.t, "running", tuple(live)), self.seq, now_ns))
+                if pending_truth is not None:  # tick k-1's truth, while the robots think
+                    pub_truth.put(P.encode(*pending_truth))
+                    pending_truth = None
                 if self.clock == "lockstep":
                     until = sent_at + self.deadline_s
                 else:
                     until = t0_wall + (k + 1) * period
-                commands, radios = self._collect(k, live, until, self.clock == "lockstep", sent_at)
-                for rid in live:
-                    if rid in commands:
-                        self.misses[rid] = 0
-                    else:
-                        self.late += self.clock == "lockstep"
-                        self.misses[rid] = self.misses.get(rid, 0) + 1
+                commands, radios = self._collect(until, self.clock == "lockstep")
+                missing = [rid for rid in live if rid not in commands]
+                for rid in commands:
+                    self.misses[rid] = 0
+                for rid in missing:
+                    self.misses[rid] = self.misses.get(rid, 0) + 1
+                if missing and self.clock == "lockstep":
+                    with self._tick_lock:  # callbacks count late arrivals too
+                        self.late += len(missing)
                 force = w.true_force()
-                states = {rid: w.robots[rid].copy() for rid in live}
-                target = w.target.copy()
+                states = [w.robots[rid].tolist() for rid in live]
+                target = w.target.tolist()
                 if k < steps:
                     w.radio([radios[r] for r in sorted(radios)])
                     w.step(commands)
-                    taus = {rid: tuple(float(x) for x in w.tau[rid]) for rid in live}
+                    taus = tuple(tuple(w.tau[rid].tolist()) for rid in live)
+                    u = tuple(tuple(w.u_prev[rid].tolist()) for rid in live)
                 else:
-                    taus = {rid: (math.nan, math.nan) for rid in live}
+                    taus = tuple((math.nan, math.nan) for _ in live)
+                    u = tuple(commands.get(r, (0.0, 0.0)) for r in live)
                 truth = P.Truth(
                     k=k,
                     t_s=k * dt,
                     robots=tuple(live),
-                    states=tuple(tuple(float(x) for x in states[r]) for r in live),
-                    u=tuple(tuple(float(x) for x in w.u_prev[r]) for r in live) if k < steps
-                    else tuple(commands.get(r, (0.0, 0.0)) for r in live),
-                    tau=tuple(taus[r] for r in live),
-                    target=tuple(float(x) for x in target),
+                    states=tuple(tuple(x) for x in states),
+                    u=u,
+                    tau=taus,
+                    target=tuple(target),
                     force=(float(force[0]), float(force[1])),
                     events=tuple(events),
                 )
-                pub_truth.put(P.encode(truth, self.seq, now_ns))
+                pending_truth = (truth, self.seq, now_ns)
                 if self.clock == "lockstep":
                     self.to_drop = {r for r in live if self.misses.get(r, 0) >= self.max_misses}
                 self.events.extend(events)
+            if pending_truth is not None:
+                pub_truth.put(P.encode(*pending_truth))
             wall = time.monotonic() - t0_wall
             lat = np.array(self.latency_s) if self.latency_s else np.array([math.nan])
             p50, p99 = (float(np.nanpercentile(lat, q)) * 1e3 for q in (50, 99))

@@ -1,0 +1,126 @@
+"""Failure handling with real processes (issue 6).
+
+* a robot that hangs (SIGSTOP) is dropped by the lockstep world after `--max-misses`
+  deadlines of `--deadline-s`; the run goes on; after SIGCONT it notices (the clock no longer
+  lists it), asks to re-join with its id and gets a body again: membership shows leave, join;
+* the world killed mid-run: every process of `hunt up` ends within 10 s, `hunt up` exits
+  non-zero, and the recording opens (after `hunt mcap recover` if it was cut short).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from agent import protocol as P
+from tools.mcap_io import open_recording
+from tests.runtime_helpers import ClockWatch, Procs, alive, children_of, client_session, loopback_endpoint, \
+    no_traceback, proc_cmdline, wait_for
+
+STOP_AT_S = 30.0  # simulated s
+DEADLINE_S = 0.2  # lockstep wall-clock deadline per tick
+MAX_MISSES = 3
+DROP_WALL_MAX_S = DEADLINE_S * MAX_MISSES + 2.0  # documented bound + scheduling slack
+REJOIN_WALL_MAX_S = 10.0
+RUN_TIMEOUT_S = 240.0
+EXIT_TIMEOUT_S = 20.0
+ALL_GONE_MAX_S = 10.0  # issue 6: no process hangs after the world dies
+VICTIM = 2
+
+
+def _truth_events(raw: list[bytes]) -> list[tuple[float, int, str]]:
+    out = []
+    for data in raw:
+        msg, _, _ = P.decode(data, P.Truth)
+        out.extend(msg.events)
+    return sorted(out)
+
+
+def test_a_stopped_robot_is_dropped_and_rejoins_after_sigcont(tmp_path):
+    run = f"sigstop-{os.getpid()}"
+    with Procs(tmp_path / "procs") as procs:
+        ep = loopback_endpoint()
+        procs.router(ep)
+        session = client_session(ep)
+        try:
+            watch, raw_truth = ClockWatch(), []
+            subs = [session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock),
+                    session.declare_subscriber(P.key_world(run, "truth"), lambda s: raw_truth.append(s.payload.to_bytes()))]
+            world = procs.start("world", "world", "hunt", "--connect", ep, "--run", run, "--duration", "120",
+                                "--clock", "lockstep", "--deadline-s", str(DEADLINE_S), "--max-misses", str(MAX_MISSES))
+            agents = {i: procs.start(f"agent{i}", "agent", "--connect", ep, "--run", run, "--id", str(i))
+                      for i in range(4)}
+            watch.wait_until(lambda c: c.state == "running" and c.t_s >= STOP_AT_S, RUN_TIMEOUT_S,
+                             f"the clock to pass {STOP_AT_S} s")
+            agents[VICTIM].signal(signal.SIGSTOP)
+            t_stop = time.monotonic()
+            watch.wait_until(lambda c: c.state == "running" and VICTIM not in c.robots, DROP_WALL_MAX_S,
+                             f"robot {VICTIM} to be dropped")
+            drop_wall = time.monotonic() - t_stop
+            agents[VICTIM].signal(signal.SIGCONT)
+            t_cont = time.monotonic()
+            watch.wait_until(lambda c: VICTIM in c.robots, REJOIN_WALL_MAX_S, f"robot {VICTIM} to re-join")
+            rejoin_wall = time.monotonic() - t_cont
+            assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
+            for i, p in agents.items():
+                assert p.wait(EXIT_TIMEOUT_S) == 0, f"agent {i}: {p.stderr()[-2000:]}"
+            no_traceback(world, *agents.values())
+            time.sleep(0.3)
+            for s in subs:
+                s.undeclare()
+        finally:
+            session.close()
+    events = [(t, r, kind) for t, r, kind in _truth_events(raw_truth) if r == VICTIM]
+    print(f"\n[sigstop] dropped {drop_wall:.2f} s wall after SIGSTOP (bound {DEADLINE_S * MAX_MISSES:.1f} s + "
+          f"slack), back {rejoin_wall:.2f} s after SIGCONT; robot {VICTIM} events {events}")
+    assert [kind for _, _, kind in events] == ["join", "leave", "join"], events
+    assert events[1][0] >= STOP_AT_S
+    assert f"dropping robot {VICTIM}: missed {MAX_MISSES} deadlines" in world.stderr()
+    assert "re-joined run" in agents[VICTIM].stderr()
+
+
+def test_world_killed_mid_run_everything_ends_and_the_recording_opens(tmp_path):
+    rec = tmp_path / "run.mcap"
+    up = subprocess.Popen([sys.executable, "-m", "tools", "up", "hunt", "--duration", "600", "--clock", "realtime",
+                           "--rate", "4", "--record", str(rec)], stdin=subprocess.DEVNULL,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    kids: dict[int, int] = {}
+    try:
+        def running() -> bool:
+            kids.update(children_of(up.pid))
+            assert up.poll() is None, "hunt up exited early"
+            return any("world" in proc_cmdline(p) for p in kids) and len(kids) >= 7 and rec.exists()
+
+        wait_for(running, 60.0, "hunt up to start its run")
+        time.sleep(3.0)  # a few simulated seconds are recorded
+        kids.update(children_of(up.pid))
+        world = [p for p in kids if "world" in proc_cmdline(p)][0]
+        t0 = time.monotonic()
+        os.kill(world, signal.SIGKILL)
+        _, err = up.communicate(timeout=ALL_GONE_MAX_S + 20)
+        elapsed = time.monotonic() - t0
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+    left = [(pid, proc_cmdline(pid)) for pid, start in kids.items() if alive(pid, start)]
+    print(f"\n[world killed] hunt up exit {up.returncode} after {elapsed:.2f} s; left {left}")
+    assert up.returncode != 0
+    assert elapsed < ALL_GONE_MAX_S, err[-2000:]
+    assert not left, left
+    report = subprocess.run([sys.executable, "-m", "tools", "report", str(rec), "--json"],
+                            capture_output=True, text=True, timeout=120)
+    if report.returncode != 0:  # cut short: the report says so and names recover
+        assert "recover" in report.stderr, report.stderr
+        fixed = tmp_path / "fixed.mcap"
+        rc = subprocess.run([sys.executable, "-m", "tools", "mcap", "recover", str(rec), str(fixed)],
+                            capture_output=True, text=True, timeout=120)
+        assert rc.returncode == 0, rc.stderr
+        rec = fixed
+    with open_recording(rec) as recording:
+        truth = [m for m in recording.messages() if m.schema == "hunt.Truth"]
+    print(f"[world killed] {len(truth)} truth messages in the recording")
+    assert len(truth) > 10, "the recording holds the ticks before the kill"
