@@ -2,16 +2,72 @@
 
 Clients use explicit tcp endpoints, multicast scouting and gossip off (docs/ARCHITECTURE.md):
 a robot reaches the others only through the router, never by a peer link.
+
+Credentials (usrpwd, docs/SECURITY.md) come from the environment, so that every shell gets
+them without an argument of its own, and no password is ever on a command line:
+    HUNT_ZENOH_USER           the user name
+    HUNT_ZENOH_PASSWORD       its password, or
+    HUNT_ZENOH_PASSWORD_FILE  a file holding it (first line; `hunt ... --password-file`)
+No user: the session opens without credentials (a router with a dictionary refuses it).
 """
 
 from __future__ import annotations
 
 import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
 
 import zenoh
 
+ENV_USER = "HUNT_ZENOH_USER"
+ENV_PASSWORD = "HUNT_ZENOH_PASSWORD"
+ENV_PASSWORD_FILE = "HUNT_ZENOH_PASSWORD_FILE"
+ENV_KEYS = (ENV_USER, ENV_PASSWORD, ENV_PASSWORD_FILE)
 
-def settings(mode: str, connect: list[str] | tuple[str, ...] = (), listen: list[str] | tuple[str, ...] = ()):
+
+class CredentialsError(ValueError):
+    """Credentials that cannot be used (a user without password, an unreadable file)."""
+
+
+@dataclass(frozen=True)
+class Credentials:
+    user: str
+    password: str = ""
+
+    def __repr__(self) -> str:  # never print a password
+        return f"Credentials(user={self.user!r}, password=***)"
+
+
+def read_password_file(path: str | os.PathLike) -> str:
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise CredentialsError(f"cannot read the password file {path}: {exc.strerror}") from None
+    password = text.splitlines()[0].strip() if text.strip() else ""
+    if not password:
+        raise CredentialsError(f"the password file {path} is empty")
+    return password
+
+
+def credentials_from_env(env=None) -> Credentials | None:
+    """Credentials of HUNT_ZENOH_USER and HUNT_ZENOH_PASSWORD(_FILE); None without a user."""
+    env = os.environ if env is None else env
+    user = env.get(ENV_USER, "")
+    password, path = env.get(ENV_PASSWORD, ""), env.get(ENV_PASSWORD_FILE, "")
+    if not user:
+        if password or path:
+            raise CredentialsError(f"{ENV_PASSWORD if password else ENV_PASSWORD_FILE} is set but {ENV_USER} is not")
+        return None
+    if not password:
+        if not path:
+            raise CredentialsError(f"user {user!r} has no password: set {ENV_PASSWORD} or {ENV_PASSWORD_FILE}")
+        password = read_password_file(path)
+    return Credentials(user, password)
+
+
+def settings(mode: str, connect: list[str] | tuple[str, ...] = (), listen: list[str] | tuple[str, ...] = (),
+             credentials: Credentials | None = None):
     """The JSON5 settings of a session: key -> JSON5 value text."""
     out = {
         "mode": json.dumps(mode),
@@ -22,13 +78,25 @@ def settings(mode: str, connect: list[str] | tuple[str, ...] = (), listen: list[
         out["connect/endpoints"] = json.dumps(list(connect))
     if listen:
         out["listen/endpoints"] = json.dumps(list(listen))
+    if credentials is not None:
+        out["transport/auth/usrpwd/user"] = json.dumps(credentials.user)
+        out["transport/auth/usrpwd/password"] = json.dumps(credentials.password)
     return out
 
 
-def open_session(mode: str, connect=(), listen=()) -> zenoh.Session:
-    """Open a zenoh session (only ever after the process has started: zenoh is not fork-safe)."""
+FROM_ENV = "from the environment"  # open_session's default: credentials_from_env()
+
+
+def open_session(mode: str, connect=(), listen=(), credentials: Credentials | None | str = FROM_ENV,
+                 extra: dict[str, str] | None = None) -> zenoh.Session:
+    """Open a zenoh session (only ever after the process has started: zenoh is not fork-safe).
+
+    credentials: FROM_ENV (default) those of the environment, if any; None: none. `extra`:
+    more JSON5 settings (key -> value text), e.g. the router's access control."""
+    if credentials is FROM_ENV:
+        credentials = credentials_from_env()
     cfg = zenoh.Config()
-    for key, value in settings(mode, connect, listen).items():
+    for key, value in {**settings(mode, connect, listen, credentials), **(extra or {})}.items():
         cfg.insert_json5(key, value)
     return zenoh.open(cfg)
 

@@ -1,5 +1,8 @@
 """The compose stack end to end (issue 5): build the image without a registry, run a hunt in
 containers, record it on the host, scale and kill robots mid-run, and leave nothing behind.
+Access control (issue 6) is on in every stack (`hunt credentials` makes each stack's secrets);
+one test runs the per-robot override and attacks the router from a container with robot
+credentials (tests/compose_probe.py).
 
 Skips on a machine without a Docker engine and Compose, except when CI=true: there a missing
 engine is a failure. The image is built once per session by docker/build-offline.sh (cold on a
@@ -93,14 +96,18 @@ def compose_cli() -> list[str]:
 
 
 class Stack:
-    """One compose project: its name, environment, recordings folder and docker queries."""
+    """One compose project: its name, environment, recordings folder, secrets and docker queries."""
 
-    def __init__(self, cli: list[str], runs: Path, **env: str):
+    def __init__(self, cli: list[str], runs: Path, files: tuple[str, ...] = (), **env: str):
         self.project = f"huntswarm-test-{os.getpid()}-{next(_names)}"
         self.run_name = self.project.replace("-", "_")
         self.runs = runs
-        self.cli = [*cli, "-p", self.project, "-f", str(REPO / "compose.yaml")]
+        self.secrets = runs.parent / f"{runs.name}-secrets"
+        run([sys.executable, "-m", "tools", "credentials", str(self.secrets), "--for-compose", "--robots", "4"], 60)
+        self.cli = [*cli, "-p", self.project, "-f", str(REPO / "compose.yaml"),
+                    *(a for f in files for a in ("-f", str(REPO / f)))]
         self.env = {**os.environ, "HUNT_RUN": self.run_name, "HUNT_RUNS_DIR": str(runs),
+                    "HUNT_SECRETS_DIR": str(self.secrets),
                     "UID": str(os.getuid()), "GID": str(os.getgid()), **env}
         self.env.pop("COMPOSE_PROJECT_NAME", None)
 
@@ -166,10 +173,10 @@ class Stack:
 def stack_factory(compose_cli, tmp_path):
     made: list[Stack] = []
 
-    def make(**env: str) -> Stack:
+    def make(files: tuple[str, ...] = (), **env: str) -> Stack:
         runs = tmp_path / f"runs{len(made)}"
         runs.mkdir()
-        made.append(Stack(compose_cli, runs, **env))
+        made.append(Stack(compose_cli, runs, files, **env))
         return made[-1]
 
     yield make
@@ -239,6 +246,62 @@ def test_compose_scale_adds_robots_and_kill_removes_one_while_the_world_runs(sta
     late_joins = [e["t_s"] for e in summary["membership_events"] if e["event"] == "join" and e["t_s"] > 0]
     assert len(late_joins) == 2 and 0 < max(late_joins) < leave_t < duration_s
     assert summary["steps"] == round(duration_s / DT_S)
+
+    stack.down()
+    stack.assert_gone()
+
+
+PROBE_S = 4.0  # s wall of spoofing and listening per probe
+
+
+def _probe(stack: Stack, user: str, *extra: str) -> dict:
+    """tests/compose_probe.py in a container on the stack's network with `user`'s secret only."""
+    (net,) = run(["docker", "network", "ls", "--format", "{{.Name}}", "--filter",
+                  f"label=com.docker.compose.project={stack.project}"], 30).stdout.split()
+    image = stack.env.get("HUNT_IMAGE", "huntswarm:latest")
+    out = run(["docker", "run", "--rm", "--network", net, "--entrypoint", "python3",
+               "-v", f"{REPO / 'tests' / 'compose_probe.py'}:/probe.py:ro",
+               "-v", f"{stack.secrets / user}:/run/secrets/{user}:ro", image, "/probe.py",
+               "--connect", "tcp/router:7447", "--run", stack.run_name, "--user", user,
+               "--password-file", f"/run/secrets/{user}", "--seconds", str(PROBE_S), *extra], 120).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_compose_access_control_isolates_robots(stack_factory):
+    """Per-robot users (docker/compose.per-robot.yaml) and the role-level user, attacked from a
+    container on the stack's network while the world is up (waiting for its robots: it
+    publishes the clock and answers joins), then the robots run the hunt."""
+    stack = stack_factory(("docker/compose.per-robot.yaml",), HUNT_ARGS="--duration 10", HUNT_ROBOTS="0")
+    stack.compose("up", "-d", "router", "recorder", "world", timeout_s=START_TIMEOUT_S)
+    (world,) = stack.containers("world")
+    wait_for(lambda: "waiting for 4 robot" in stack.logs(world), START_TIMEOUT_S, "the world waiting for robots")
+    root = f"hunt/{stack.run_name}"
+
+    per_robot = _probe(stack, "robot-1", "--other", "0")
+    role = _probe(stack, "robot")
+    for name, r in (("robot-1", per_robot), ("robot", role)):
+        assert r["refused_without_credentials"] and r["refused_wrong_password"], (name, r)
+        assert r["query_replies"] == 0, (name, r)
+        assert not [k for k in r["received"] if "truth" in k or k.endswith("/stats")], (name, r["received"])
+        assert r["spoofed_puts"] > 0
+    # positive control: the probes' sessions worked, they got the waiting world's clock
+    for r in (per_robot, role):
+        assert r["received"].get(f"{root}/world/clock", 0) > 0, r["received"]
+        assert set(r["received"]) == {f"{root}/world/clock"}, r["received"]
+        assert r["tokens"] == [], r["tokens"]  # a liveliness watch on ** sees no token
+
+    stack.compose("up", "-d", timeout_s=START_TIMEOUT_S)  # the four robots: the run starts
+
+    status = run(["docker", "wait", world], END_TIMEOUT_S).stdout.strip()
+    assert status == "0", f"world exit status {status}\n{stack.logs(world)[-4000:]}"
+    (recorder,) = stack.containers("recorder")
+    wait_for(lambda: "hunt record: wrote" in stack.logs(recorder), 120, "the recorder's file")
+    # nothing spoofed reached the world (it counts undecodable actuate/radio as rejected) or
+    # the recorder (which records every key of the run and counts what it cannot decode)
+    assert "; rejected 0;" in stack.logs(recorder), stack.logs(recorder)[-3000:]
+    summary = stack.report()
+    assert summary["robots"] == 4 and _events(summary, "join") == [0, 1, 2, 3]
+    assert summary["messages"]["rejected"] == 0, summary["messages"]
 
     stack.down()
     stack.assert_gone()

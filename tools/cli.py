@@ -1,5 +1,5 @@
 """The `hunt` command line: `sim` (in-process), `up` (processes over Zenoh), `world`, `agent`,
-`router`, and the recording tools `record`, `report`, `plot`, `mcap recover`.
+`router`, `credentials`, and the recording tools `record`, `report`, `plot`, `mcap recover`.
 
 Exit status: 0 success, 2 bad usage, scenario or recording (one line "hunt: error: ..." on
 stderr), 1 an output file could not be written, 130 interrupted.
@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -111,6 +112,39 @@ def _run_args(p: argparse.ArgumentParser, connect: bool = True) -> None:
     )
 
 
+def _auth_args(p: argparse.ArgumentParser) -> None:
+    """Credentials for a router with access control (docs/SECURITY.md)."""
+    p.add_argument(
+        "--user",
+        metavar="NAME",
+        help="zenoh user name for a router with access control: world, recorder, robot-<id> or "
+        "robot (default: $HUNT_ZENOH_USER; none: no credentials)",
+    )
+    p.add_argument(
+        "--password-file",
+        metavar="FILE",
+        help="file whose first line is the user's password (default: $HUNT_ZENOH_PASSWORD, else "
+        "the file $HUNT_ZENOH_PASSWORD_FILE); there is no password option: a command line is "
+        "visible to every user of the machine",
+    )
+
+
+def _apply_credentials(args: argparse.Namespace) -> None:
+    """--user / --password-file into the environment that agent.transport.open_session reads,
+    checked here so a bad combination is a usage error, not a traceback in a node."""
+    from agent.transport import ENV_PASSWORD, ENV_PASSWORD_FILE, ENV_USER, CredentialsError, credentials_from_env
+
+    if args.user is not None:
+        os.environ[ENV_USER] = args.user
+    if args.password_file is not None:
+        os.environ.pop(ENV_PASSWORD, None)
+        os.environ[ENV_PASSWORD_FILE] = args.password_file
+    try:
+        credentials_from_env()
+    except CredentialsError as e:
+        raise UsageError(str(e)) from None
+
+
 def _clock_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--clock",
@@ -180,6 +214,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument("--no-record", action="store_true",
                      help="do not start the recorder (default: record)")
+    up.add_argument("--no-auth", action="store_true",
+                    help="run the router without authentication and access control, so agents from "
+                    "another shell can join (default: every process gets its own random "
+                    "credentials and the router enforces the ACL of docs/SECURITY.md)")
     up.set_defaults(func=cmd_up)
 
     world = sub.add_parser(
@@ -191,6 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
     _scenario_args(world)
     _clock_args(world)
     _run_args(world)
+    _auth_args(world)
     world.add_argument("--max-misses", type=int, default=3, metavar="N",
                        help="lockstep: drop a robot after N missed deadlines in a row (default: 3)")
     world.add_argument("--start-timeout-s", type=float, default=60.0, metavar="S",
@@ -206,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     agent.add_argument("--id", type=int, default=None, metavar="N",
                        help="ask for robot id N (refused if in use; default: the world assigns one)")
     _run_args(agent)
+    _auth_args(agent)
     agent.add_argument("--join-timeout-s", type=float, default=30.0, metavar="S",
                        help="give up if no world answers within S seconds (default: 30)")
     agent.add_argument("--world-timeout-s", type=float, default=10.0, metavar="S",
@@ -219,7 +259,31 @@ def build_parser() -> argparse.ArgumentParser:
     )
     router.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:7447",
                         help="endpoint to listen on (default: tcp/127.0.0.1:7447)")
+    router.add_argument("--dictionary", metavar="FILE",
+                        help="usrpwd dictionary, one user:password per line (users world, recorder, "
+                        "launcher, robot, robot-<id>): refuse sessions without valid credentials and "
+                        "enforce the default-deny ACL of docs/SECURITY.md (default: no "
+                        "authentication, no access control)")
+    router.add_argument("--run", metavar="NAME", default="*",
+                        help="with --dictionary: the run the ACL admits, keys hunt/NAME/** "
+                        "(default: '*', every run)")
     router.set_defaults(func=cmd_router)
+
+    creds = sub.add_parser(
+        "credentials",
+        help="make random credentials for a router with access control (compose, several shells)",
+        description="Create DIR (mode 0700) with the router's dictionary DIR/users and one "
+        "password file per user, DIR/world, DIR/recorder, DIR/launcher, DIR/robot (role-level: "
+        "any robot id) and DIR/robot-0 .. DIR/robot-<N-1>, all mode 0600. Then: hunt router "
+        "--dictionary DIR/users; hunt agent --id 0 --user robot-0 --password-file DIR/robot-0.",
+    )
+    creds.add_argument("dir", metavar="DIR", help="the directory to create (must not exist)")
+    creds.add_argument("--robots", type=int, default=4, metavar="N",
+                       help="per-robot users robot-0 .. robot-<N-1> (default: 4)")
+    creds.add_argument("--for-compose", action="store_true",
+                       help="files mode 0644 instead of 0600, so the containers' user can read the "
+                       "secret compose mounts into each container; DIR stays 0700 (default: 0600)")
+    creds.set_defaults(func=cmd_credentials)
     _recording_parsers(sub)
     return parser
 
@@ -238,6 +302,7 @@ def _recording_parsers(sub) -> None:
     record.add_argument("file", metavar="FILE.mcap", help="the recording to write (overwritten)")
     _scenario_args(record, optional=True)
     _run_args(record)
+    _auth_args(record)
     record.add_argument("--clock", choices=("lockstep", "realtime"), default=None,
                         help="the world's clock, stored in the metadata (default: unknown)")
     record.add_argument("--grace-s", type=float, default=0.5, metavar="S",
@@ -417,6 +482,13 @@ def cmd_up(args: argparse.Namespace) -> int:
             endpoint_address(args.listen)
         except ValueError as e:
             raise UsageError(str(e)) from None
+    if not args.no_auth and args.run is not None:
+        from tools.acl import AclError, access_control
+
+        try:
+            access_control([], args.run)
+        except AclError as e:
+            raise UsageError(f"--run: {e} (or use --no-auth)") from None
     from tools.launcher import up
 
     status, log, extra = up(args, scenario)
@@ -431,6 +503,7 @@ def cmd_world(args: argparse.Namespace) -> int:
     scenario = _load(args)
     _positive("--deadline-s", args.deadline_s)
     _positive("--rate", args.rate)
+    _apply_credentials(args)
     from world.node import main as world_main
 
     return world_main(args, scenario)
@@ -439,6 +512,7 @@ def cmd_world(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     if args.id is not None and args.id < 0:
         raise UsageError(f"--id must be >= 0, got {args.id}")
+    _apply_credentials(args)
     from agent.node import main as agent_main
 
     return agent_main(args)
@@ -456,6 +530,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     if not (args.grace_s >= 0 and math.isfinite(args.grace_s)):
         raise UsageError(f"--grace-s must be >= 0, got {args.grace_s}")
     _positive("--flush-interval-s", args.flush_interval_s)
+    _apply_credentials(args)
     from tools.recorder import main as record_main
 
     return record_main(args, scenario)
@@ -522,7 +597,29 @@ def cmd_router(args: argparse.Namespace) -> int:
         endpoint_address(args.listen)
     except ValueError as e:
         raise UsageError(str(e)) from None
+    if args.dictionary is not None:
+        from tools.acl import AclError
+        from tools.router import auth_settings
+
+        try:
+            auth_settings(args.dictionary, args.run)
+        except AclError as e:
+            raise UsageError(str(e)) from None
     return router_main(args)
+
+
+def cmd_credentials(args: argparse.Namespace) -> int:
+    from tools.acl import AclError, credential_users, write_credentials_dir
+
+    if not 0 <= args.robots <= 10_000:
+        raise UsageError(f"--robots must be in 0..10000, got {args.robots}")
+    try:
+        paths = write_credentials_dir(args.dir, credential_users(args.robots),
+                                      0o644 if args.for_compose else 0o600)
+    except AclError as e:
+        raise UsageError(str(e)) from None
+    print(f"{PROG} credentials: wrote {paths['users']} and {len(paths) - 1} password files", file=sys.stderr)
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,7 +23,8 @@ import numpy as np
 
 from agent import protocol as P
 from agent.params import Scenario
-from agent.transport import open_session
+from agent.transport import ENV_KEYS, open_session
+from tools.acl import RunCredentials, robot_user
 from tools.runlog import RunLog
 
 PR_SET_PDEATHSIG = 1
@@ -84,13 +85,16 @@ class Children:
     def __init__(self):
         self.procs: list[tuple[str, subprocess.Popen]] = []
 
-    def spawn(self, name: str, argv: list[str]) -> subprocess.Popen:
+    def spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None) -> subprocess.Popen:
+        """`env`: more environment for this child (its credentials); credentials of the
+        launcher's own environment are never passed on."""
+        base = {k: v for k, v in os.environ.items() if k not in ENV_KEYS}
         p = subprocess.Popen(
             [sys.executable, "-m", "tools", *argv],
             stdin=subprocess.DEVNULL,
             stdout=sys.stderr.fileno(),
             stderr=sys.stderr.fileno(),
-            env={**os.environ, PARENT_ENV: str(os.getpid())},
+            env={**base, PARENT_ENV: str(os.getpid()), **(env or {})},
         )
         self.procs.append((name, p))
         return p
@@ -112,34 +116,66 @@ class Children:
 
 
 class Collector:
-    """Truth, estimates and actuate commands of one run, as the messages arrive."""
+    """Truth, estimates and actuate commands of one run. The callbacks only keep the raw
+    payloads (the launcher shares the CPU with the run it watches); build() decodes them."""
 
     def __init__(self):
         self.lock = threading.Lock()
-        self.truth: dict[int, P.Truth] = {}
-        self.estimates: dict[tuple[int, int], P.Estimate] = {}
+        self.raw_truth: list[bytes] = []
+        self.raw_estimates: list[bytes] = []
         self.done = threading.Event()
         self.stats: dict = {}
         self.world_wall_s: float | None = None
         self.rejected = 0
+        self._decoded = None  # ((len raw_truth, len raw_estimates), (truth, estimates))
+        self.clock: P.Clock | None = None  # the latest clock message
 
     def on_truth(self, sample) -> None:
-        try:
-            msg, _, _ = P.decode(sample.payload.to_bytes(), P.Truth)
-        except P.ProtocolError:
-            self.rejected += 1
-            return
+        data = sample.payload.to_bytes()
         with self.lock:
-            self.truth[msg.k] = msg
+            self.raw_truth.append(data)
 
     def on_estimate(self, sample) -> None:
-        try:
-            msg, _, _ = P.decode(sample.payload.to_bytes(), P.Estimate)
-        except P.ProtocolError:
-            self.rejected += 1
-            return
+        data = sample.payload.to_bytes()
         with self.lock:
-            self.estimates[(msg.k, msg.robot)] = msg
+            self.raw_estimates.append(data)
+
+    def decoded(self) -> tuple[dict, dict]:
+        """(truth by k, estimates by (k, robot)) from the payloads kept so far; malformed
+        ones are counted in self.rejected."""
+        with self.lock:
+            raw_truth, raw_est = list(self.raw_truth), list(self.raw_estimates)
+        sizes = (len(raw_truth), len(raw_est))
+        if self._decoded is not None and self._decoded[0] == sizes:
+            return self._decoded[1]
+        truth: dict[int, P.Truth] = {}
+        estimates: dict[tuple[int, int], P.Estimate] = {}
+        rejected = 0
+        for data in raw_truth:
+            try:
+                msg, _, _ = P.decode(data, P.Truth)
+            except P.ProtocolError:
+                rejected += 1
+                continue
+            truth[msg.k] = msg
+        for data in raw_est:
+            try:
+                msg, _, _ = P.decode(data, P.Estimate)
+            except P.ProtocolError:
+                rejected += 1
+                continue
+            estimates[(msg.k, msg.robot)] = msg
+        self.rejected = rejected
+        self._decoded = (sizes, (truth, estimates))
+        return truth, estimates
+
+    @property
+    def truth(self) -> dict:
+        return self.decoded()[0]
+
+    @property
+    def estimates(self) -> dict:
+        return self.decoded()[1]
 
     def on_stats(self, sample) -> None:
         try:
@@ -156,11 +192,13 @@ class Collector:
             msg, _, _ = P.decode(sample.payload.to_bytes(), P.Clock)
         except P.ProtocolError:
             return
+        self.clock = msg
         if msg.state == "done":
             self.done.set()
 
     def build(self, sc: Scenario, clock: str) -> RunLog:
-        return runlog_from_messages(sc, clock, self.truth, self.estimates)
+        truth, estimates = self.decoded()
+        return runlog_from_messages(sc, clock, truth, estimates)
 
 
 def runlog_from_messages(sc: Scenario, clock: str, truth: dict, estimates: dict) -> RunLog:
@@ -221,6 +259,35 @@ def runlog_from_messages(sc: Scenario, clock: str, truth: dict, estimates: dict)
         k_t=sc.target.k_t,
         c_t=sc.target.c_t,
     )
+
+
+class Schedule:
+    """[schedule] events for real processes. A leave: the world removes the robot at its
+    tick; the launcher then ends that agent. A join: the lockstep world holds the tick with
+    a "waiting" clock until the newcomer's token appears, so the join lands on the same tick
+    as in `hunt sim`; the realtime world does not wait (the join lands when the new process
+    is up, ~1-2 s later). Joiners get ids run.robots, run.robots + 1, ... as in tools.sim."""
+
+    def __init__(self, sc: Scenario):
+        self.pending = sorted(sc.schedule.events, key=lambda e: e[0])
+        self.next_id = sc.run.robots
+
+    def due(self, clock: P.Clock | None, mode: str) -> list[tuple[str, int]]:
+        out = []
+        if clock is None or clock.state == "done":
+            return out
+        started = clock.state == "running" or clock.k > 0 or clock.robots
+        while self.pending and started and self.pending[0][0] <= clock.t_s + 1e-9:
+            t_ev, kind, robot = self.pending[0]
+            if kind == "join":
+                if mode == "lockstep" and clock.state != "waiting":
+                    break  # the world asks for it by holding the tick
+                out.append(("join", self.next_id))
+                self.next_id += 1
+            else:
+                out.append(("leave", robot))
+            self.pending.pop(0)
+        return out
 
 
 def scenario_argv(args) -> list[str]:
@@ -297,8 +364,23 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
     listen = args.listen or f"tcp/127.0.0.1:{free_port()}"
     run = args.run or f"{sc.name}-{os.getpid()}-{int(time.time())}"
     print(f"hunt up: run '{run}', router on {listen}", file=sys.stderr, flush=True)
-    print(f"hunt up: join from another shell with: hunt agent --connect {listen} --run {run}",
-          file=sys.stderr, flush=True)
+    # ---- access control (issue 6, docs/SECURITY.md): per-process credentials, default on
+    auth = None if getattr(args, "no_auth", False) else RunCredentials(
+        sc.run.robots + sum(1 for e in sc.schedule.events if e[1] == "join"))
+    if auth is None:
+        print(f"hunt up: no access control; join from another shell with: hunt agent --connect {listen} --run {run}",
+              file=sys.stderr, flush=True)
+    else:
+        print("hunt up: access control on, credentials for its own processes only "
+              "(--no-auth lets agents from another shell join)", file=sys.stderr, flush=True)
+
+    def cred(user: str) -> dict | None:  # a child's environment: its user and password
+        return None if auth is None else auth.env(user)
+
+    def agent(rid: int) -> subprocess.Popen:
+        return children.spawn("agent", ["agent", "--connect", listen, "--run", run, "--id", str(rid)],
+                              env=cred(robot_user(rid)))
+    # ---- end of access control setup
     children = Children()
     collector = Collector()
     got_signal = []
@@ -312,11 +394,13 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     session = None
     try:
-        router = children.spawn("router", ["router", "--listen", listen])
+        router = children.spawn("router", ["router", "--listen", listen]
+                                + ([] if auth is None else ["--dictionary", str(auth.dictionary), "--run", run]))
         if not wait_listening(listen, 10.0, router):
             print(f"hunt: error: the router did not come up on {listen}", file=sys.stderr)
             return 1, None, {}
-        session = open_session("client", connect=[listen])
+        session = open_session("client", connect=[listen],
+                               credentials=None if auth is None else auth.credentials("launcher"))
         subs = [
             session.declare_subscriber(P.key_world(run, "truth"), collector.on_truth),
             session.declare_subscriber(P.key_robot(run, "*", "estimate"), collector.on_estimate),
@@ -327,6 +411,7 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
             recorder = children.spawn(
                 "recorder",
                 ["record", record, *scenario_argv(args), "--connect", listen, "--run", run, "--clock", args.clock],
+                env=cred("recorder"),
             )
             if not wait_recorder(session, run, recorder, RECORDER_READY_TIMEOUT_S):
                 print(f"hunt: error: the recorder did not get ready (run '{run}', file {record})", file=sys.stderr)
@@ -335,16 +420,24 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
             "world",
             ["world", *scenario_argv(args), "--connect", listen, "--run", run, "--clock", args.clock,
              "--deadline-s", str(args.deadline_s), "--rate", str(args.rate)],
+            env=cred("world"),
         )
-        for _ in range(sc.run.robots):
-            children.spawn("agent", ["agent", "--connect", listen, "--run", run])
+        agents: dict[int, subprocess.Popen] = {}  # robot id -> its process
+        for rid in range(sc.run.robots):  # ids as tools.sim gives them
+            agents[rid] = agent(rid)
+        schedule = Schedule(sc)
         t_start = time.monotonic()
         while world.poll() is None:
             dead = [(n, p.returncode) for n, p in children.procs if n == "router" and p.poll() is not None]
             if dead:
                 print("hunt: error: the router exited during the run", file=sys.stderr)
                 break
-            time.sleep(0.05)
+            for kind, rid in schedule.due(collector.clock, args.clock):
+                if kind == "join":
+                    agents[rid] = agent(rid)
+                elif rid in agents and agents[rid].poll() is None:
+                    agents[rid].send_signal(signal.SIGTERM)  # the world removed it at its tick
+            time.sleep(0.01 if schedule.pending else 0.05)
         wall = time.monotonic() - t_start
         collector.done.wait(timeout=2.0)
         time.sleep(0.3)  # the last estimates may trail the world's final message
@@ -361,12 +454,13 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
         status = 0 if world.returncode == 0 and not failed else 1
         for name, rc in failed:
             print(f"hunt: error: {name} exited with status {rc}", file=sys.stderr)
-        missing = [k for k in range(sc.run.steps + 1) if k not in collector.truth]
+        truth, estimates = collector.decoded()
+        missing = [k for k in range(sc.run.steps + 1) if k not in truth]
         if world.returncode == 0 and missing:
             print(f"hunt: error: {len(missing)} ticks of truth never arrived (first: {missing[0]})",
                   file=sys.stderr)
             status = 1
-        log = collector.build(sc, args.clock) if collector.truth else None
+        log = runlog_from_messages(sc, args.clock, truth, estimates) if truth else None
         # wall_s: the world's tick loop (what real-time factor means); startup_s: the rest
         tick_wall = collector.world_wall_s if collector.world_wall_s is not None else wall
         extra = {
@@ -388,3 +482,5 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
             children.end_all()
         if session is not None:
             session.close()
+        if auth is not None:
+            auth.remove()
