@@ -61,6 +61,7 @@ JOIN_TIMEOUT_S = 20.0  # s wall, from starting agents until their tokens are vis
 EXIT_TIMEOUT_S = 15.0  # s wall, a process that should be ending
 LEAVE_TOL_S = 0.5  # s simulated, from the SIGKILL of an agent to its leave event
 JOIN_NEWCOMER_AT_S = 5.0  # s simulated, start the 4th agent once the clock passes this
+REALTIME_PACE_TOL = 0.02  # fraction: a realtime run may end at most this much early (last tick)
 KILL_AT_S = 15.0  # s simulated, SIGKILL an agent once the clock passes this
 MATCH_TIMEOUT_S = 5.0  # s wall, for a declared subscriber to be seen as matching
 NO_MATCH_OBSERVE_S = 1.0  # s wall, how long "no subscriber on truth" is watched per phase
@@ -476,6 +477,8 @@ def test_realtime_clock_smoke(procs, run_name):
           f"wall_s {summary['wall_s']:.2f}")
     assert summary["clock"] == "realtime"
     assert summary["steps"] == 200
+    # the realtime world keeps its period however fast the robots answer: 10 s at rate 2
+    assert summary["wall_s"] >= 10.0 / 2 * (1 - REALTIME_PACE_TOL), summary["wall_s"]
     assert isinstance(summary["messages"]["late"], int), summary["messages"]
     no_traceback(up)
 

@@ -125,7 +125,8 @@ class WorldNode:
         self.stop = threading.Event()
         self._rejected = 0
         self._count_lock = threading.Lock()
-        self.late = 0
+        self.late = 0  # robot-ticks whose command was not there when the tick closed
+        self.stale = 0  # actuate/radio messages that arrived after their tick closed
         self.misses: dict[int, int] = {}
         self.events: list[tuple[float, int, str]] = []
         self.to_drop: set[int] = set()
@@ -202,9 +203,9 @@ class WorldNode:
             if rid is None or msg.robot != rid or rid not in self._live:
                 bad = True  # impersonation, unknown robot, or not live
             elif msg.k != k:
-                bad = msg.k > k  # from the future: rejected; from the past: late
-                if not bad and kind is P.Actuate:
-                    self.late += 1  # a command that arrived after its tick
+                bad = msg.k > k  # from the future: rejected
+                if not bad:
+                    self.stale += 1  # after its tick closed (that tick counted it late already)
             else:
                 bad = False
                 if kind is P.Actuate:
@@ -299,6 +300,8 @@ class WorldNode:
             if timeout <= 0:
                 break
             if self._complete.wait(min(timeout, 0.02)):
+                if not wait_all:  # realtime: the tick lasts its period however fast robots are
+                    time.sleep(max(0.0, until - time.monotonic()))
                 break
             if wait_all:
                 with self._tick_lock:
@@ -402,9 +405,7 @@ class WorldNode:
                     self.misses[rid] = 0
                 for rid in missing:
                     self.misses[rid] = self.misses.get(rid, 0) + 1
-                if missing and self.clock == "lockstep":
-                    with self._tick_lock:  # callbacks count late arrivals too
-                        self.late += len(missing)
+                self.late += len(missing)  # held (realtime) or waited for in vain (lockstep)
                 force = w.true_force()
                 states = [w.robots[rid].tolist() for rid in live]
                 target = w.target.tolist()
@@ -441,7 +442,8 @@ class WorldNode:
             pub_clock.put(P.encode(P.Clock(steps, steps * dt, "done", tuple(w.ids()))))
             log(
                 f"run '{run}' done: {steps} ticks in {wall:.2f} s wall ({steps * dt / wall:.1f}x real time), "
-                f"rejected {self.rejected}, late {self.late}, rejected commands {w.rejected_commands}, "
+                f"rejected {self.rejected}, late {self.late} (stale arrivals {self.stale}), "
+                f"rejected commands {w.rejected_commands}, "
                 f"latency p50 {p50:.2f} ms p99 {p99:.2f} ms"
             )
             time.sleep(0.2)  # let the last truth and clock messages leave
