@@ -222,7 +222,7 @@ def _plain(value):
 
 def to_wire(msg) -> dict:
     """The map that goes on the wire, without the envelope (also the JSON of the recorder)."""
-    return {f.name: _plain(getattr(msg, f.name)) for f in dataclasses.fields(msg)}
+    return {name: _plain(getattr(msg, name)) for name in _FIELD_NAMES[type(msg)]}
 
 
 _FIELD_NAMES = {cls: tuple(f.name for f in dataclasses.fields(cls)) for cls in MESSAGE_TYPES.values()}

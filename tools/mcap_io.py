@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import IO, Any
 
 import msgpack
+import orjson
 import zstandard
 from mcap.data_stream import RecordBuilder
 from mcap.exceptions import McapError
@@ -93,7 +94,12 @@ def _null_nan(value):
 
 
 def to_json(value: Any) -> bytes:
-    """Compact JSON of plain data, NaN and +-inf written as null."""
+    """Compact JSON of plain data, NaN and +-inf written as null (orjson does that itself; the
+    recorder writes every message through here, and float formatting is most of its work)."""
+    try:
+        return orjson.dumps(value)
+    except TypeError:  # what orjson refuses (an int beyond 64 bits, a non-str key): the json module
+        pass
     try:
         text = json.dumps(value, allow_nan=False, separators=(",", ":"))
     except ValueError:  # a NaN somewhere: only then walk the value
@@ -102,8 +108,9 @@ def to_json(value: Any) -> bytes:
 
 
 def message_json(msg) -> bytes:
-    """The JSON of a protocol message on its raw channel: `to_wire(msg)`, NaN -> null."""
-    return to_json(P.to_wire(msg))
+    """The JSON of a protocol message on its raw channel: `to_wire(msg)`, NaN -> null (tuples
+    go to to_json as they are: both JSON writers make arrays of them)."""
+    return to_json({name: P._wire_value(getattr(msg, name)) for name in P._FIELD_NAMES[type(msg)]})
 
 
 def _nan_fields(type_name: str) -> set[str]:
