@@ -27,14 +27,16 @@ import zenoh
 from agent import protocol as P
 from agent.brain import Brain
 from agent.scenario import ScenarioError, scenario_from_dict
-from agent.transport import open_session
+from agent.transport import has_router, open_session
 
 EXIT_OK = 0
 EXIT_WORLD_LOST = 1
 EXIT_NO_WORLD = 3
 EXIT_REFUSED = 4
 
-_CLOCK, _WORLD_GONE = "clock", "world_gone"
+_CLOCK, _WORLD_GONE, _WORLD_BACK = "clock", "world_gone", "world_back"
+WORLD_GRACE_S = 1.0  # s after the world's token vanished: still no router -> an outage, wait;
+# the router there and the token not back -> the world left the run
 
 
 _LOG_SINK: list = []  # (session, run) once the session is open: log lines also go to zenoh
@@ -61,6 +63,8 @@ class AgentNode:
         self.world_timeout_s = world_timeout_s
         self.inbox: queue.Queue = queue.Queue()
         self.rejected = 0
+        self.outages = 0  # router connections lost (and waited for)
+        self._session = None
         self.rejoins = 0  # times the world dropped this robot and took it back
         self.brain = None
         self.brain_errors = 0  # sense messages the estimator/controller raised on (counted in rejected)
@@ -90,8 +94,9 @@ class AgentNode:
         self.inbox.put((_CLOCK, "", sample.payload.to_bytes()))
 
     def _on_world_alive(self, sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self.inbox.put((_WORLD_GONE, "", b""))
+        # decided WORLD_GRACE_S later by the main loop: a router that shuts down cleanly
+        # undeclares the world's token while this session still counts it as connected
+        self.inbox.put((_WORLD_GONE if sample.kind == zenoh.SampleKind.DELETE else _WORLD_BACK, "", b""))
 
     def join(self, session, robot: int | None = None) -> P.JoinReply | None:
         """Ask the world for a body (id `robot`, default the one asked on the command line)."""
@@ -130,6 +135,7 @@ class AgentNode:
             session.close()
 
     def _serve(self, session) -> int:
+        self._session = session
         run = self.run
         _LOG_SINK[:] = [(session, run)]
         subs = [
@@ -191,10 +197,20 @@ class AgentNode:
         log(self.robot, f"joined run '{run}' as robot {self.robot} ({reply.clock} clock)")
         self.last_msg = time.monotonic()
         status = EXIT_OK
+        gone_at = None  # when the world's token vanished, until decided (see WORLD_GRACE_S)
         try:
             while not self.stop.is_set():
+                if gone_at is not None and time.monotonic() - gone_at >= WORLD_GRACE_S:
+                    gone_at = None
+                    if has_router(session):
+                        log(self.robot, "error: the world left the run (its liveliness token vanished); exiting")
+                        status = EXIT_WORLD_LOST
+                        break
+                    self.outages += 1
+                    log(self.robot, f"lost the router (outage {self.outages}); waiting for it to come back "
+                        f"(at most {self.world_timeout_s:g} s without a word from the world)")
                 try:
-                    kind, key, data = self.inbox.get(timeout=0.5)
+                    kind, key, data = self.inbox.get(timeout=0.1 if gone_at is not None else 0.5)
                 except queue.Empty:
                     if time.monotonic() - self.last_msg > self.world_timeout_s:
                         log(self.robot, f"error: nothing from the world for {self.world_timeout_s:g} s; exiting")
@@ -227,9 +243,9 @@ class AgentNode:
                         self.rejoins += 1
                         log(self.robot, f"re-joined run '{run}' as robot {self.robot}")
                 elif kind == _WORLD_GONE:
-                    log(self.robot, "error: the world left the run (its liveliness token vanished); exiting")
-                    status = EXIT_WORLD_LOST
-                    break
+                    gone_at = time.monotonic() if gone_at is None else gone_at
+                elif kind == _WORLD_BACK and gone_at is not None:
+                    gone_at = None  # the token came back within the grace: nothing happened
         finally:
             self.step = None
             # final counts on hunt/<run>/robot/<id>/stats (tests and the recorder read them)

@@ -103,3 +103,13 @@ def open_session(mode: str, connect=(), listen=(), credentials: Credentials | No
 
 def payload_bytes(sample) -> bytes:
     return sample.payload.to_bytes()
+
+
+def has_router(session) -> bool:
+    """True while `session` (a client) is connected to a router. A liveliness token that
+    vanishes while this is False went with the lost router, not with its owner: zenoh
+    reconnects (about 1-3 s after a router restart) and re-declares tokens and subscribers."""
+    try:
+        return any(True for _ in session.info.routers_zid())
+    except Exception:  # a closed session: no router
+        return False

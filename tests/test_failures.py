@@ -15,6 +15,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from agent import protocol as P
 from tools.mcap_io import open_recording
 from tests.runtime_helpers import ClockWatch, Procs, alive, children_of, client_session, loopback_endpoint, \
@@ -124,3 +126,62 @@ def test_world_killed_mid_run_everything_ends_and_the_recording_opens(tmp_path):
         truth = [m for m in recording.messages() if m.schema == "hunt.Truth"]
     print(f"[world killed] {len(truth)} truth messages in the recording")
     assert len(truth) > 10, "the recording holds the ticks before the kill"
+
+
+ROUTER_DOWN_AT_WALL_S = 4.0  # s after the first running clock
+ROUTER_DOWN_S = 1.0  # s between the router's end and its restart
+RT_DURATION_S = 24.0  # simulated, realtime at rate 2: 12 s wall
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+def test_a_router_restart_during_a_realtime_run_is_survived(tmp_path, signum):
+    """Kill the router mid-run and start it again on the same port: sessions reconnect (zenoh
+    re-declares tokens and subscribers), no robot leaves, the run completes, and the gap is
+    counted as late commands."""
+    run = f"router-restart-{signum}-{os.getpid()}"
+    with Procs(tmp_path / "procs") as procs:
+        ep = loopback_endpoint()
+        router = procs.router(ep)
+        world = procs.start("world", "world", "hunt", "--connect", ep, "--run", run, "--robots", "2",
+                            "--duration", str(RT_DURATION_S), "--clock", "realtime", "--rate", "2")
+        agents = {i: procs.start(f"agent{i}", "agent", "--connect", ep, "--run", run, "--id", str(i))
+                  for i in range(2)}
+        wait_for(lambda: "starting" in world.stderr(), 60.0, "the world to start ticking")
+        time.sleep(ROUTER_DOWN_AT_WALL_S)
+        router.signal(signum)
+        router.wait(EXIT_TIMEOUT_S)
+        time.sleep(ROUTER_DOWN_S)
+        procs.router(ep)
+        assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
+        for i, p in agents.items():
+            assert p.wait(EXIT_TIMEOUT_S) == 0, f"agent {i}: {p.stderr()[-2000:]}"
+        no_traceback(world, *agents.values())
+    done = [ln for ln in world.stderr().splitlines() if " done: " in ln][0]
+    late = int(done.split("late ")[1].split()[0])
+    kept = int(done.split("router outages ")[1].split(",")[0])
+    print(f"\n[router restart] {done}")
+    assert "dropping robot" not in world.stderr()
+    assert kept == 2, "both robots' tokens vanished with the router and were kept"
+    assert late > 0, "the outage shows as late (held) commands"
+    # a router that ends cleanly undeclares the world's token to the agents while they still
+    # count it connected: they must not take that for the world leaving
+    for p in agents.values():
+        assert "error" not in p.stderr() and "is done at t = 24 s" in p.stderr(), p.stderr()
+
+
+def test_latency_histogram_matches_numpy_percentiles_within_one_bin():
+    """The world keeps latencies in fixed bins (constant memory over a 30-minute soak)."""
+    import math
+
+    import numpy as np
+
+    from world.node import LatencyHistogram
+
+    rng = np.random.default_rng(7)
+    x = np.concatenate([rng.lognormal(math.log(2e-3), 0.6, 50_000), [5.0, 0.0]])  # one overflow, one zero
+    h = LatencyHistogram()
+    for v in x:
+        h.add(float(v))
+    for q in (50, 90, 99):
+        assert abs(h.percentile_ms(q) - float(np.percentile(x, q)) * 1e3) <= LatencyHistogram.BIN_S * 1e3, q
+    assert math.isnan(LatencyHistogram().percentile_ms(50))

@@ -30,13 +30,14 @@ import zenoh
 
 from agent import protocol as P
 from agent.params import Scenario
-from agent.transport import open_session
+from agent.transport import has_router, open_session
 from tools import foxglove as F
 from tools import mcap_io as M
 
 EXIT_OK = 0
 EXIT_WRITE_FAILED = 1
 EXIT_NO_ROUTER = 4
+WORLD_GRACE_S = 1.0  # s after the world's token vanished with the router still there: it left
 GRACE_S = 0.5  # s wall after the run's end, for trailing estimates and stats
 POLL_S = 0.05  # s, longest wait of the main loop for a message
 BATCH = 2000  # messages handled between two checks of the end conditions
@@ -71,6 +72,8 @@ class Recorder:
         self.max_lag_ns = 0  # receive -> written, at most
         self._fox: dict[str, int] = {}
         self.writer: M.RecordingWriter | None = None
+        self._session = None
+        self._world_gone_at: float | None = None  # the world's token vanished then (undecided)
         self._keys = {
             "truth": P.key_world(run, "truth"),
             "clock": P.key_world(run, "clock"),
@@ -83,7 +86,10 @@ class Recorder:
         self.inbox.put((_DATA, time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
 
     def _on_alive(self, sample) -> None:
-        self.inbox.put((_ALIVE, time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+        alive = sample.kind == zenoh.SampleKind.PUT
+        # a token that vanishes while the session has no router went with the router
+        lost_router = not alive and self._session is not None and not has_router(self._session)
+        self.inbox.put((_ALIVE, time.time_ns(), str(sample.key_expr), (alive, lost_router)))
 
     # ------------------------------------------------------------ writing
     def open_file(self):
@@ -121,16 +127,21 @@ class Recorder:
         self.counts[F.TOPICS[topic]] += 1
 
     def handle(self, item) -> None:
-        """Write one inbox item: (_DATA, receive ns, key, payload) or (_ALIVE, ns, key, alive)."""
+        """Write one inbox item: (_DATA, receive ns, key, payload) or (_ALIVE, ns, key, (alive,
+        lost_router)): lost_router = the token vanished with the router, not with its owner."""
         kind, log_ns, key, payload = item
         self.max_lag_ns = max(self.max_lag_ns, time.time_ns() - log_ns)
         if kind == _ALIVE:
-            self._write_raw(key, M.LIVELINESS_SCHEMA, None, M.to_json({"alive": payload}), log_ns, log_ns, 0)
+            alive, lost_router = payload
+            self._write_raw(key, M.LIVELINESS_SCHEMA, None, M.to_json({"alive": alive}), log_ns, log_ns, 0)
             if key == self._keys["world_alive"]:
-                if payload:
+                if alive:
                     self.world_seen = True
-                elif self.world_seen:
-                    self._end("the world left the run")
+                    self._world_gone_at = None
+                elif lost_router:
+                    self._note("lost the router; recording on when it is back", time.time_ns(), "warning")
+                elif self.world_seen and self._world_gone_at is None:
+                    self._world_gone_at = time.monotonic()  # decided in _loop, WORLD_GRACE_S later
             return
         try:
             msg, seq, stamp = P.decode(payload)
@@ -172,7 +183,7 @@ class Recorder:
     # ------------------------------------------------------------ the process
     def serve(self) -> int:
         try:
-            session = open_session("client", connect=[self.connect])
+            session = self._session = open_session("client", connect=[self.connect])
         except zenoh.ZError as exc:
             log(f"error: cannot reach the router at {self.connect}: {exc}")
             return EXIT_NO_ROUTER
@@ -225,6 +236,13 @@ class Recorder:
                 self.handle(item)
                 self._drain(BATCH)
             self.writer.maybe_flush()
+            if self._world_gone_at is not None and time.monotonic() - self._world_gone_at >= WORLD_GRACE_S:
+                # a router that shuts down cleanly undeclares the world's token first
+                self._world_gone_at = None
+                if has_router(self._session):
+                    self._end("the world left the run")
+                else:
+                    self._note("lost the router; recording on when it is back", time.time_ns(), "warning")
             if self.end_at is not None and time.monotonic() >= self.end_at:
                 return
         self.ended_by = self.ended_by or "stopped by a signal"

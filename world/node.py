@@ -28,10 +28,11 @@ import zenoh
 from agent import protocol as P
 from agent.params import Scenario
 from agent.scenario import scenario_to_dict
-from agent.transport import open_session
+from agent.transport import has_router, open_session
 from world.core import World
 
 EXIT_OK = 0
+ROUTER_GRACE_S = 0.3  # s, realtime: a robot token that vanished is gone only if still gone then
 EXIT_NO_ROBOTS = 3
 EXIT_NO_ROUTER = 4
 EXIT_STOPPED = 130
@@ -49,6 +50,30 @@ def log(text: str) -> None:
             session.put(P.key_log(run, "world"), P.encode(P.LogLine(level, "world", text[:4096]), 0, time.time_ns()))
         except zenoh.ZError:
             pass
+
+
+class LatencyHistogram:
+    """Control-loop latencies in fixed bins (BIN_S wide, up to MAX_S, one overflow bin): the
+    memory stays constant however long the run (a list grew by one float per command)."""
+
+    BIN_S = 10e-6
+    MAX_S = 2.0
+
+    def __init__(self):
+        self.counts = np.zeros(int(round(self.MAX_S / self.BIN_S)) + 1, dtype=np.int64)
+        self.n = 0
+
+    def add(self, seconds: float) -> None:
+        b = int(seconds / self.BIN_S) if seconds > 0 else 0
+        self.counts[min(b, len(self.counts) - 1)] += 1
+        self.n += 1
+
+    def percentile_ms(self, q: float) -> float:
+        """The q-th percentile in ms, at the middle of its bin (NaN without samples)."""
+        if self.n == 0:
+            return math.nan
+        b = int(np.searchsorted(np.cumsum(self.counts), q / 100.0 * self.n, side="left"))
+        return (b + 0.5) * self.BIN_S * 1e3
 
 
 class Membership:
@@ -125,12 +150,16 @@ class WorldNode:
         self.stop = threading.Event()
         self._rejected = 0
         self._count_lock = threading.Lock()
+        self.tokens_kept = 0  # robot tokens that vanished with the router and were kept
+        self._token_gen: dict[int, int] = {}  # liveliness events seen per robot
+        self._pending_gone: dict[int, tuple[float, int]] = {}  # realtime: rid -> (when, gen)
+        self._session = None
         self.late = 0  # robot-ticks whose command was not there when the tick closed
         self.stale = 0  # actuate/radio messages that arrived after their tick closed
         self.misses: dict[int, int] = {}
         self.events: list[tuple[float, int, str]] = []
         self.to_drop: set[int] = set()
-        self.latency_s: list[float] = []
+        self.latency = LatencyHistogram()  # world sends sense -> receives actuate
         self.seq = 0
         self.scenario_dict = scenario_to_dict(sc)
         self._sched = sorted(sc.schedule.events, key=lambda e: e[0])  # as tools.sim orders them
@@ -178,7 +207,42 @@ class WorldNode:
         rid = P.robot_from_key(str(sample.key_expr))
         if rid is None:
             return
-        self.members.token(rid, sample.kind == zenoh.SampleKind.PUT)
+        alive = sample.kind == zenoh.SampleKind.PUT
+        with self._count_lock:
+            self._token_gen[rid] = self._token_gen.get(rid, 0) + 1
+            if not alive and not has_router(self._session):
+                # the token went with the router (restart, link loss), not with the robot: keep
+                # the body; zenoh reconnects and re-declares it. Missed commands count late.
+                self.tokens_kept += 1
+                return
+            if not alive and self.clock == "realtime":
+                # a router that shuts down cleanly undeclares tokens while still connected:
+                # decide ROUTER_GRACE_S later (_confirm_gone); lockstep decides at once (its
+                # leaves land on the tick, tests/test_runtime.py)
+                self._pending_gone[rid] = (time.monotonic(), self._token_gen[rid])
+                return
+        self.members.token(rid, alive)
+
+    def _confirm_gone(self) -> None:
+        """Realtime: tokens that vanished ROUTER_GRACE_S ago and did not come back are gone if
+        the router is still there; without a router they went with it and are kept."""
+        now = time.monotonic()
+        with self._count_lock:
+            due = [(rid, gen) for rid, (t, gen) in self._pending_gone.items() if now - t >= ROUTER_GRACE_S]
+            for rid, _ in due:
+                del self._pending_gone[rid]
+            gens = dict(self._token_gen)
+        if not due:
+            return
+        router = has_router(self._session)
+        for rid, gen in due:
+            if gens.get(rid) != gen:
+                continue  # declared again meanwhile
+            if router:
+                self.members.token(rid, False)
+            else:
+                with self._count_lock:
+                    self.tokens_kept += 1
 
     def _on_actuate(self, sample) -> None:
         self._on_robot_msg(sample, P.Actuate)
@@ -210,7 +274,7 @@ class WorldNode:
                 bad = False
                 if kind is P.Actuate:
                     self._commands[rid] = msg.u
-                    self.latency_s.append(t_rx - self._sent_at)
+                    self.latency.add(t_rx - self._sent_at)
                 else:
                     self._radios[rid] = msg
                 if len(self._commands) == len(self._need) == len(self._radios) and self._need:
@@ -256,6 +320,8 @@ class WorldNode:
             time.sleep(0.01)
 
     def _membership_at_tick(self, leaves: tuple[int, ...] = ()) -> list[tuple[float, int, str]]:
+        if self._pending_gone:
+            self._confirm_gone()
         tokens, gone = self.members.snapshot()
         t = self.world.t
         out = []
@@ -328,6 +394,7 @@ class WorldNode:
             session.close()
 
     def _serve(self, session) -> int:
+        self._session = session
         run, sc, w = self.run, self.sc, self.world
         _LOG_SINK[:] = [(session, run)]
         token = session.liveliness().declare_token(P.key_world(run, "alive"))
@@ -435,15 +502,15 @@ class WorldNode:
             if pending_truth is not None:
                 pub_truth.put(P.encode(*pending_truth))
             wall = time.monotonic() - t0_wall
-            lat = np.array(self.latency_s) if self.latency_s else np.array([math.nan])
-            p50, p99 = (float(np.nanpercentile(lat, q)) * 1e3 for q in (50, 99))
+            p50, p99 = self.latency.percentile_ms(50), self.latency.percentile_ms(99)
             stats = P.Stats(self.rejected, self.late, w.rejected_commands, p50, p99, wall, steps + 1)
             session.put(P.key_world(run, "stats"), P.encode(stats))
             pub_clock.put(P.encode(P.Clock(steps, steps * dt, "done", tuple(w.ids()))))
             log(
                 f"run '{run}' done: {steps} ticks in {wall:.2f} s wall ({steps * dt / wall:.1f}x real time), "
                 f"rejected {self.rejected}, late {self.late} (stale arrivals {self.stale}), "
-                f"rejected commands {w.rejected_commands}, "
+                f"rejected commands {w.rejected_commands}, robot tokens kept through router outages "
+                f"{self.tokens_kept}, "
                 f"latency p50 {p50:.2f} ms p99 {p99:.2f} ms"
             )
             time.sleep(0.2)  # let the last truth and clock messages leave
