@@ -170,19 +170,21 @@ def handler_cost(path: Path, scratch: Path, limit: int = 40_000) -> dict:
 
 
 def replay_ticks(path: Path) -> tuple[list[list[tuple[str, bytes]]], str]:
-    """The raw messages of a recording as msgpack payloads, grouped by tick (a group starts
-    at each running clock of the world), and the run name."""
-    ticks: list[list[tuple[str, object, int]]] = [[]]
+    """The raw messages of a recording as msgpack payloads, grouped by tick (the `k` of each
+    message; one without, e.g. a log line, goes with the tick of the message before it; the
+    world sends its clock once per simulated second, so the clock cannot mark ticks), and the
+    run name."""
+    ticks: dict[int, list[tuple[str, object, int]]] = {}
+    k = 0
     with M.open_recording(path) as rec:
         run = rec.run
         for m in rec.messages():
             if not m.schema.startswith("hunt.") or m.schema == M.LIVELINESS_SCHEMA:
                 continue
             msg = M.message_from_json(m.schema, m.data, m.sequence, m.publish_time)
-            if isinstance(msg, P.Clock) and msg.state == "running":
-                ticks.append([])
-            ticks[-1].append((m.topic, msg, m.sequence))
-    return [t for t in ticks if t], run
+            k = getattr(msg, "k", k)
+            ticks.setdefault(k, []).append((m.topic, msg, m.sequence))
+    return [ticks[k] for k in sorted(ticks)], run
 
 
 def replay(path: Path, robots: int, duration_s: float, tmp: Path) -> dict:
