@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import signal
 import subprocess
 import sys
@@ -37,6 +36,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from agent import protocol as P
+from benchmarks._machine import machine
 from agent.transport import open_session
 from tools import mcap_io as M
 from tools.launcher import free_port, wait_listening
@@ -44,17 +44,6 @@ from tools.recorder import key_recorder_alive
 
 CONTIGUOUS = ("sense", "actuate", "radio", "estimate", "truth")
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def machine() -> dict:
-    cpu = ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "")
-    except OSError:
-        pass
-    return {"nproc": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
-            "kernel": platform.release()}
 
 
 def cpu_ticks(pid: int) -> int | None:

@@ -17,9 +17,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import time
+
+from benchmarks._machine import machine as _machine
 
 TARGET_RTF = 100.0
 OPENBLAS_VARS = ("OPENBLAS_CORETYPE", "OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")
@@ -36,25 +37,9 @@ def pin_to_one_core(cpu: int = 0) -> str:
     return f"pinned to CPU {cpu} (os.sched_setaffinity)"
 
 
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            return next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), "unknown")
-    except OSError:
-        return "unknown"
-
-
 def machine(affinity_before: int | None) -> dict:
-    import numpy
-
-    return {
-        "nproc": os.cpu_count(),
-        "cpus_available_before_pinning": affinity_before,
-        "cpu": cpu_model(),
-        "python": platform.python_version(),
-        "numpy": numpy.__version__,
-        "env": {k: os.environ.get(k) for k in OPENBLAS_VARS},  # None = unset
-    }
+    return _machine(cpus_available_before_pinning=affinity_before,
+                    env={k: os.environ.get(k) for k in OPENBLAS_VARS})  # None = unset
 
 
 def bench(duration_s: float, repeat: int) -> tuple[list[float], list[float]]:

@@ -24,7 +24,7 @@ import sys
 import threading
 import time
 
-from benchmarks.bench_runtime import machine
+from benchmarks._machine import machine
 
 GROWTH_LIMIT = 0.10  # issue 6: at most +10 % resident memory after the first minute
 LATE_BUDGET = 0  # docs/BENCHMARKS.md: 0 late commands at 8 robots, 20 Hz realtime
