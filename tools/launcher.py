@@ -248,16 +248,7 @@ def runlog_from_messages(sc: Scenario, clock: str, truth: dict, estimates: dict)
         est_target=est_target,
         est_force=est_force,
         membership=membership,
-        scenario=sc.name,
-        seed=sc.run.seed,
-        clock=clock,
-        window_s=tuple(sc.run.window_s),
-        R_t=sc.control.R_t,
-        L=sc.robot.L,
-        tau1_max=sc.robot.tau1_max,
-        tau2_max=sc.robot.tau2_max,
-        k_t=sc.target.k_t,
-        c_t=sc.target.c_t,
+        **RunLog.facts(sc, clock),
     )
 
 

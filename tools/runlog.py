@@ -49,6 +49,16 @@ class RunLog:
     k_t: float = 1.0
     c_t: float = 1.0
 
+    @staticmethod
+    def facts(sc, clock: str) -> dict:
+        """The run facts of a RunLog of scenario `sc` (agent.params.Scenario) run on `clock`:
+        what every producer (tools.sim, the launcher, the MCAP reader) fills in the same way."""
+        return {
+            "scenario": sc.name, "seed": sc.run.seed, "clock": clock, "window_s": tuple(sc.run.window_s),
+            "R_t": sc.control.R_t, "L": sc.robot.L, "tau1_max": sc.robot.tau1_max,
+            "tau2_max": sc.robot.tau2_max, "k_t": sc.target.k_t, "c_t": sc.target.c_t,
+        }
+
     @property
     def n_slots(self) -> int:
         return self.robots.shape[1]

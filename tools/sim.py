@@ -131,16 +131,7 @@ class LogBuilder:
             est_target=self.est_target,
             est_force=self.est_force,
             membership=self.membership,
-            scenario=sc.name,
-            seed=sc.run.seed,
-            clock=clock,
-            window_s=tuple(sc.run.window_s),
-            R_t=sc.control.R_t,
-            L=sc.robot.L,
-            tau1_max=sc.robot.tau1_max,
-            tau2_max=sc.robot.tau2_max,
-            k_t=sc.target.k_t,
-            c_t=sc.target.c_t,
+            **RunLog.facts(sc, clock),
         )
 
 
