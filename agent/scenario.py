@@ -218,6 +218,11 @@ def _validate(s: Scenario) -> None:
     )
     limit_deg = math.degrees(s.robot.steer_limit)
     for i, pose in enumerate(init.robots):
+        # the escape force (Eq 41) is 1/|r|: a robot on the target makes it undefined
+        _check(
+            math.hypot(pose[0] - init.target[0], pose[1] - init.target[2]) > 0.0,
+            f"initial.robots[{i}] is at the target's position ({pose[0]!r}, {pose[1]!r})",
+        )
         phi_deg = pose[4]
         _check(
             abs(phi_deg) <= limit_deg,

@@ -140,7 +140,9 @@ def scenarios(draw):
         control=ControlParams(
             R_R=draw(st.none() | positive), spacing=draw(st.sampled_from(["fixed", "by_count"]))
         ),
-        initial=InitialParams(robots=tuple(draw(st.lists(pose, max_size=n)))),
+        # a robot exactly on the target (the origin) is refused by validation
+        initial=InitialParams(robots=tuple(draw(st.lists(pose.filter(lambda p: (p[0], p[1]) != (0.0, 0.0)),
+                                                        max_size=n)))),
         schedule=ScheduleParams(events=tuple(draw(st.lists(event, max_size=4)))),
     )
 
@@ -214,6 +216,7 @@ def test_optional_field_accepts_a_number():
             "initial.robots lists 2 robots but run.robots = 1",
         ),
         ({"schedule": {"events": [[1.0, "jump", 0]]}}, "schedule.events[0] event must be one of"),
+        ({"initial": {"robots": [[0.0, 0.0, 0.0, 0.0, 0.0]]}}, "initial.robots[0] is at the target's position"),
         ({"schedule": {"events": [[-1.0, "join", 0]]}}, "schedule.events[0] t_s must be >= 0"),
         (
             {"schedule": {"events": [[1.0, "join", 0.5]]}},
