@@ -31,21 +31,16 @@ requests; agent i.rejected == garbage on its sense key + garbage on the clock.
 
 from __future__ import annotations
 
-import os
-import re
 import signal
 import threading
 import time
-import uuid
 
 import numpy as np
-import pytest
 import zenoh
 
 from agent import protocol as P
 from tests.runtime_helpers import (
     OVERSIZE_BYTES,
-    Procs,
     StatsWatch,
     alive_robots,
     client_session,
@@ -73,19 +68,6 @@ QUERY_TIMEOUT_S = 10.0  # s wall, one join query
 RUN_TIMEOUT_S = 240.0  # s wall, the flood and the run
 EXIT_TIMEOUT_S = 20.0  # s wall, a process that should be ending
 WALL_BUDGET_S = 180.0  # s wall for the whole test (measured 10-11 s on 2 shared cores)
-
-
-@pytest.fixture
-def procs(tmp_path):
-    group = Procs(tmp_path / "procs")
-    yield group
-    group.close()
-
-
-@pytest.fixture
-def run_name(request):
-    stem = re.sub(r"[^A-Za-z0-9]+", "-", request.node.name).strip("-")[:40]
-    return f"{stem}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
 
 
 class Gate:

@@ -87,19 +87,6 @@ def validator(schema: dict):
     return cls(schema)
 
 
-@pytest.fixture
-def run_name(request):
-    stem = re.sub(r"[^A-Za-z0-9]+", "-", request.node.name).strip("-")[:40]
-    return f"{stem}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
-
-
-@pytest.fixture
-def procs(tmp_path):
-    group = Procs(tmp_path / "procs")
-    yield group
-    group.close()
-
-
 # ------------------------------------------------------------------ examples of messages
 
 NAN = math.nan

@@ -87,13 +87,6 @@ ROBOTS_HUNT = 4  # run.robots of the hunt scenario
 
 
 @pytest.fixture
-def procs(tmp_path):
-    group = Procs(tmp_path / "procs")
-    yield group
-    group.close()
-
-
-@pytest.fixture
 def endpoint(procs):
     ep = loopback_endpoint()
     procs.router(ep)
@@ -105,12 +98,6 @@ def session(endpoint):
     s = client_session(endpoint)
     yield s
     s.close()
-
-
-@pytest.fixture
-def run_name(request):
-    stem = re.sub(r"[^A-Za-z0-9]+", "-", request.node.name).strip("-")[:40]
-    return f"{stem}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
 
 
 def world_args(run: str, ep: str, *extra: str) -> list[str]:

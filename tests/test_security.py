@@ -23,7 +23,7 @@ import zenoh
 
 from agent import protocol as P
 from agent.transport import Credentials, open_session
-from tests.runtime_helpers import Procs, loopback_endpoint, no_traceback, wait_for
+from tests.runtime_helpers import loopback_endpoint, no_traceback, wait_for
 from tools.acl import (
     AclError,
     RunCredentials,
@@ -44,13 +44,6 @@ IGNORED = {"wall_s", "realtime_factor", "clock", "messages", "startup_s", "recor
 
 
 # ----------------------------------------------------------------------------- fixtures
-
-
-@pytest.fixture
-def procs(tmp_path):
-    group = Procs(tmp_path / "procs")
-    yield group
-    group.close()
 
 
 @pytest.fixture

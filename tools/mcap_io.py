@@ -54,7 +54,7 @@ from mcap.writer import CompressionType, IndexType, Writer
 from agent import protocol as P
 from agent.estimate import Reception
 from agent.params import Scenario
-from agent.scenario import ScenarioError, scenario_from_dict, scenario_to_dict
+from agent.scenario import scenario_from_dict, scenario_to_dict
 
 CHUNK_BYTES = 64 * 1024  # uncompressed records per chunk, at most
 FLUSH_INTERVAL_S = 1.0  # a chunk with messages is closed at the latest this long after its first
@@ -545,19 +545,23 @@ def read_recording(stream: IO[bytes], name: str = "<stream>") -> Recording:
                      other_metadata=by_name, _reader=reader)
 
 
-@contextlib.contextmanager
-def open_recording(path: str | os.PathLike) -> Iterator[Recording]:
-    """`with open_recording(path) as rec:` -- read_recording on a file, closed afterwards."""
-    name = str(path)
+def _open_input(name: str) -> IO[bytes]:
+    """`name` opened for reading; a missing file, a directory or an OS error -> RecordingError."""
     try:
-        f = open(name, "rb")  # noqa: SIM115 - closed by the with below
+        return open(name, "rb")  # noqa: SIM115 - the callers close it
     except FileNotFoundError:
         raise RecordingError(f"{name}: no such file") from None
     except IsADirectoryError:
         raise RecordingError(f"{name} is a directory, not a recording") from None
     except OSError as exc:
         raise RecordingError(f"cannot read {name}: {exc.strerror}") from None
-    with f:
+
+
+@contextlib.contextmanager
+def open_recording(path: str | os.PathLike) -> Iterator[Recording]:
+    """`with open_recording(path) as rec:` -- read_recording on a file, closed afterwards."""
+    name = str(path)
+    with _open_input(name) as f:
         yield read_recording(f, name)
 
 
@@ -696,14 +700,7 @@ def recover_files(in_path: str, out_path: str) -> RecoverResult:
     """recover() from file to file; OUT is written as OUT.part and renamed when complete."""
     if os.path.abspath(in_path) == os.path.abspath(out_path):
         raise RecordingError("IN and OUT must be different files")
-    try:
-        src = open(in_path, "rb")  # noqa: SIM115 - closed by the with below
-    except FileNotFoundError:
-        raise RecordingError(f"{in_path}: no such file") from None
-    except IsADirectoryError:
-        raise RecordingError(f"{in_path} is a directory, not a recording") from None
-    except OSError as exc:
-        raise RecordingError(f"cannot read {in_path}: {exc.strerror}") from None
+    src = _open_input(in_path)
     tmp = f"{out_path}.part"
     with src:
         try:
