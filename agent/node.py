@@ -68,6 +68,7 @@ class AgentNode:
         self.rejoins = 0  # times the world dropped this robot and took it back
         self.brain = None
         self.brain_errors = 0  # sense messages the estimator/controller raised on (counted in rejected)
+        self.publish_errors = 0  # ticks whose outputs zenoh refused to send (session trouble)
         self.seq = 0
         self.last_k = -1
         self.stop = threading.Event()
@@ -88,7 +89,13 @@ class AgentNode:
             return
         with self.lock:
             self.last_msg = time.monotonic()
-            step(sample.payload.to_bytes())
+            try:
+                step(sample.payload.to_bytes())
+            except zenoh.ZError:
+                # a tick in flight while the agent shuts down finds the session closing: the
+                # command no longer matters. Any other time it is a lost command: counted.
+                if not self.stop.is_set() and self.step is not None:
+                    self.publish_errors += 1
 
     def _on_clock(self, sample) -> None:
         self.inbox.put((_CLOCK, "", sample.payload.to_bytes()))
@@ -248,6 +255,10 @@ class AgentNode:
                     gone_at = None  # the token came back within the grace: nothing happened
         finally:
             self.step = None
+            # let a tick already inside the sense callback finish before the session goes
+            # (bounded: a publisher blocked on a dead link must not hold the exit)
+            if self.lock.acquire(timeout=1.0):
+                self.lock.release()
             # final counts on hunt/<run>/robot/<id>/stats (tests and the recorder read them)
             stats = P.Stats(self.rejected, 0, self.brain.nonfinite_commands, math.nan, math.nan, math.nan, self.last_k + 1)
             session.put(P.key_robot(run, self.robot, "stats"), P.encode(stats, self.seq + 1, time.time_ns()))
@@ -256,6 +267,8 @@ class AgentNode:
                 s.undeclare()
             if self.rejected:
                 log(self.robot, f"rejected {self.rejected} malformed or out-of-order messages")
+            if self.publish_errors:
+                log(self.robot, f"{self.publish_errors} tick(s) whose outputs zenoh could not send")
         return status
 
 

@@ -185,3 +185,36 @@ def test_latency_histogram_matches_numpy_percentiles_within_one_bin():
     for q in (50, 90, 99):
         assert abs(h.percentile_ms(q) - float(np.percentile(x, q)) * 1e3) <= LatencyHistogram.BIN_S * 1e3, q
     assert math.isnan(LatencyHistogram().percentile_ms(50))
+
+
+class _Sample:
+    """What a zenoh subscriber hands the sense callback: only `.payload.to_bytes()` is read."""
+
+    def __init__(self, data: bytes):
+        self.payload = self
+        self._data = data
+
+    def to_bytes(self) -> bytes:
+        return self._data
+
+
+def test_a_tick_in_flight_while_the_agent_shuts_down_is_no_traceback(capfd):
+    """CI once saw `callback error ... zenoh.ZError: session closed` from an agent ended by
+    SIGTERM: a sense callback already running published after the session closed. A real
+    session is closed under the callback here; the shutdown case is silent and uncounted, the
+    same failure while running counts as a publish error instead of escaping to zenoh."""
+    from agent.node import AgentNode
+    from agent.transport import open_session
+
+    session = open_session("peer", connect=[])
+    pub = session.declare_publisher("hunt/test/closed")
+    session.close()
+    node = AgentNode("tcp/127.0.0.1:1", "test", 0, join_timeout_s=1.0, world_timeout_s=1.0)
+    node.step = lambda data: pub.put(data)
+    node.stop.set()  # SIGTERM arrived
+    node._on_sense(_Sample(b"tick"))
+    assert node.publish_errors == 0
+    node.stop.clear()  # the same while running: counted, not raised
+    node._on_sense(_Sample(b"tick"))
+    assert node.publish_errors == 1
+    assert "Traceback" not in capfd.readouterr().err

@@ -197,7 +197,11 @@ class WorldNode:
             scenario=self.scenario_dict,
             clock=self.clock,
         ) if rid is not None else P.JoinReply(False, 0, reason, {}, self.clock)
-        query.reply(P.key_world(self.run, "join"), P.encode(reply))
+        try:
+            query.reply(P.key_world(self.run, "join"), P.encode(reply))
+        except zenoh.ZError as exc:  # the session is closing, or the asker went away
+            log(f"join request {req.nonce}: the reply could not be sent ({exc})")
+            return
         if rid is not None:
             log(f"join request {req.nonce}: assigned robot {rid}")
         else:
