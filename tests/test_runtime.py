@@ -492,3 +492,28 @@ def test_agent_without_a_router_exits_with_a_clear_error(procs, run_name):
     assert rc != 0
     assert "Traceback" not in err, f"a traceback instead of a clear error:\n{err}"
     assert any("error:" in ln and ep in ln for ln in err.splitlines()), err
+
+
+def test_the_launcher_spools_what_it_keeps_to_disk_in_order_and_counts_a_full_disk():
+    """hunt up keeps every truth and estimate payload for its summary; they go to a temporary
+    file (its memory stays flat however long the run: docs/BENCHMARKS.md, soak). Round trip
+    in order, binary-safe; on a full disk (/dev/full, ENOSPC) each append is counted, not raised."""
+    import threading
+
+    from tools.launcher import Spool
+
+    spool = Spool(threading.Lock())
+    payloads = [bytes([i % 256]) * (i * 37 % 5000) for i in range(2000)] + [b"", b"\x00" * 70000]
+    for data in payloads:
+        spool.append(data)
+    assert len(spool) == len(payloads) and spool.lost == 0
+    assert spool.read() == payloads
+    spool.append(b"after a read")
+    assert spool.read() == payloads + [b"after a read"]
+    spool.close()
+
+    with open("/dev/full", "r+b", buffering=0) as full:
+        spool = Spool(threading.Lock(), file=full)
+        for data in payloads[:10]:
+            spool.append(data)
+        assert (len(spool), spool.lost) == (0, 10)

@@ -14,8 +14,10 @@ import ctypes
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -115,14 +117,74 @@ class Children:
                 p.wait()
 
 
+class Spool:
+    """Byte strings appended to an anonymous temporary file (length-prefixed) and read back
+    in order: what the launcher keeps of a run lives on disk, not in its memory, so its
+    resident size stays flat however long the run (8 robots: ~4.4 MB per minute of file).
+
+    An append that fails (disk full) is counted in `lost`, not raised: the run goes on and
+    the summary says what it could not see."""
+
+    _LEN = struct.Struct("<I")
+
+    def __init__(self, lock: threading.Lock, file=None):
+        self.lock = lock
+        # unbuffered: a failed write fails here, not at some later flush
+        self.file = tempfile.TemporaryFile(prefix="hunt-up-", buffering=0) if file is None else file
+        self.end = 0  # bytes of complete records
+        self.count = 0
+        self.lost = 0
+
+    def append(self, data: bytes) -> None:
+        record = self._LEN.pack(len(data)) + data
+        with self.lock:
+            try:
+                written = self.file.write(record)
+            except OSError:
+                written = -1
+            if written == len(record):
+                self.end += written
+                self.count += 1
+                return
+            self.lost += 1
+            try:  # drop a partial record, so the ones after it still line up
+                self.file.truncate(self.end)
+                self.file.seek(self.end)
+            except OSError:
+                pass
+
+    def __len__(self) -> int:
+        return self.count
+
+    def read(self) -> list[bytes]:
+        with self.lock:
+            self.file.seek(0)
+            blob = self.file.read(self.end)
+            self.file.seek(self.end)
+        out, pos, n = [], 0, len(blob)
+        size = self._LEN.size
+        while pos + size <= n:
+            (length,) = self._LEN.unpack_from(blob, pos)
+            pos += size
+            if pos + length > n:  # a write cut short by a full disk
+                break
+            out.append(blob[pos : pos + length])
+            pos += length
+        return out
+
+    def close(self) -> None:
+        self.file.close()
+
+
 class Collector:
     """Truth, estimates and actuate commands of one run. The callbacks only keep the raw
-    payloads (the launcher shares the CPU with the run it watches); build() decodes them."""
+    payloads, spooled to a temporary file (the launcher shares the CPU with the run it
+    watches and must not grow with its length); decoded() reads and decodes them."""
 
     def __init__(self):
         self.lock = threading.Lock()
-        self.raw_truth: list[bytes] = []
-        self.raw_estimates: list[bytes] = []
+        self.raw_truth = Spool(self.lock)
+        self.raw_estimates = Spool(self.lock)
         self.done = threading.Event()
         self.stats: dict = {}
         self.world_wall_s: float | None = None
@@ -131,23 +193,29 @@ class Collector:
         self.clock: P.Clock | None = None  # the latest clock message
 
     def on_truth(self, sample) -> None:
-        data = sample.payload.to_bytes()
-        with self.lock:
-            self.raw_truth.append(data)
+        self.raw_truth.append(sample.payload.to_bytes())
 
     def on_estimate(self, sample) -> None:
-        data = sample.payload.to_bytes()
-        with self.lock:
-            self.raw_estimates.append(data)
+        self.raw_estimates.append(sample.payload.to_bytes())
+
+    def close(self) -> None:
+        """Free the spool files (decoded() keeps answering from its last result)."""
+        self.raw_truth.close()
+        self.raw_estimates.close()
+
+    @property
+    def lost(self) -> int:
+        """Payloads the spool could not keep (disk full)."""
+        return self.raw_truth.lost + self.raw_estimates.lost
 
     def decoded(self) -> tuple[dict, dict]:
         """(truth by k, estimates by (k, robot)) from the payloads kept so far; malformed
         ones are counted in self.rejected."""
-        with self.lock:
-            raw_truth, raw_est = list(self.raw_truth), list(self.raw_estimates)
-        sizes = (len(raw_truth), len(raw_est))
+        sizes = (len(self.raw_truth), len(self.raw_estimates))
         if self._decoded is not None and self._decoded[0] == sizes:
             return self._decoded[1]
+        raw_truth, raw_est = self.raw_truth.read(), self.raw_estimates.read()
+        sizes = (len(raw_truth), len(raw_est))
         truth: dict[int, P.Truth] = {}
         estimates: dict[tuple[int, int], P.Estimate] = {}
         rejected = 0
@@ -446,12 +514,16 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
         for name, rc in failed:
             print(f"hunt: error: {name} exited with status {rc}", file=sys.stderr)
         truth, estimates = collector.decoded()
+        if collector.lost:
+            print(f"hunt: warning: {collector.lost} truth/estimate messages could not be kept "
+                  f"(temporary directory full?); the summary misses them", file=sys.stderr)
         missing = [k for k in range(sc.run.steps + 1) if k not in truth]
         if world.returncode == 0 and missing:
             print(f"hunt: error: {len(missing)} ticks of truth never arrived (first: {missing[0]})",
                   file=sys.stderr)
             status = 1
         log = runlog_from_messages(sc, args.clock, truth, estimates) if truth else None
+        collector.close()
         # wall_s: the world's tick loop (what real-time factor means); startup_s: the rest
         tick_wall = collector.world_wall_s if collector.world_wall_s is not None else wall
         extra = {
