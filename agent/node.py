@@ -2,7 +2,7 @@
 
 Life of an agent:
   1. open a client session to the router, subscribe to the world's clock and liveliness;
-  2. ask the world to join (query hunt/<run>/world/join), retrying with a log line while no
+  2. ask the world to join (query hunt/<run>/world/join/<id>, or .../join/any), retrying with a log line while no
      world answers, giving up with a clear error after --join-timeout-s;
   3. subscribe to its own sense topic, then declare the liveliness token hunt/<run>/alive/robot/<id>: the world adds the body at
      its next tick and sends sense messages from then on;
@@ -112,7 +112,7 @@ class AgentNode:
         deadline = time.monotonic() + self.join_timeout_s
         announced = False
         while not self.stop.is_set():
-            for reply in session.get(P.key_world(self.run, "join"), payload=req, timeout=1.0):
+            for reply in session.get(P.key_join(self.run, robot), payload=req, timeout=1.0):
                 if reply.ok is None:
                     continue
                 try:
@@ -153,7 +153,7 @@ class AgentNode:
         if reply is None:
             if self.stop.is_set():
                 return EXIT_OK
-            log(self.robot, f"error: no world answered on {P.key_world(run, 'join')} within "
+            log(self.robot, f"error: no world answered on {P.key_join(run, self.requested)} within "
                 f"{self.join_timeout_s:g} s (is `hunt world --run {run}` running and connected to {self.connect}?)")
             return EXIT_NO_WORLD
         if not reply.accepted:

@@ -8,7 +8,7 @@ Per tick k (dt = run.dt_s):
                                  actuator applies over [t_k, t_k+1])
                        Estimate (for the recorder only)
     world -> all     : Clock    (k, t, state of the run), Truth (recorder/launcher only)
-    robot -> world   : JoinRequest (a query on world/join), answered by JoinReply
+    robot -> world   : JoinRequest (a query on world/join/<id|any>), answered by JoinReply
 
 Wire format: a msgpack map {"schema": "hunt.Sense", "version": 1, "seq": n, "stamp_ns": t, ...fields}.
 `decode` checks every field (type, shape, finiteness, ranges, sizes) and raises
@@ -54,6 +54,19 @@ def key_robot(run: str, robot: int | str, topic: str) -> str:
 def key_world(run: str, topic: str) -> str:
     """hunt/<run>/world/{clock,truth,join,alive}."""
     return f"hunt/{run}/world/{topic}"
+
+
+JOIN_ANY = "any"  # last chunk of a join key that asks the world to assign an id
+
+
+def key_join(run: str, robot: int | str | None) -> str:
+    """hunt/<run>/world/join/<id>: where a robot asks to join as <id>; .../join/any (robot
+    None or < 0) asks for any free id; robot '*' gives the world's queryable. The id is in
+    the key, not only in the request, so that the router's ACL ties it to the asker's
+    credentials: robot-<i> may query join/<i> only (docs/SECURITY.md)."""
+    if robot is None or (isinstance(robot, int) and robot < 0):
+        robot = JOIN_ANY
+    return f"hunt/{run}/world/join/{robot}"
 
 
 def key_alive(run: str, robot: int | str) -> str:

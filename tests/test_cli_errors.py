@@ -223,3 +223,12 @@ def test_format_summary_flattens_and_aligns():
             ("ok", "true"),
         ]
     ]
+
+
+def test_a_robot_user_cannot_ask_for_another_id(tmp_path):
+    """The router lets robot-<i> query world/join/<i> only; the CLI says so before connecting."""
+    secret = tmp_path / "robot-1"
+    secret.write_text("not-a-real-password\n")
+    result = hunt("agent", "--id", "2", "--user", "robot-1", "--password-file", str(secret),
+                  "--connect", "tcp/127.0.0.1:9")
+    assert_one_line_error(result, "--id 2", "'robot-1' may join as robot 1 only")

@@ -137,7 +137,7 @@ def test_agents_and_world_take_100k_malformed_messages(procs, run_name, capsys):
 
         # the gate joins like an agent: join query, sense subscriber, then the token
         req = P.encode(P.JoinRequest(robot=GATE, nonce="flood-gate"))
-        replies = [r for r in session.get(P.key_world(run, "join"), payload=req, timeout=QUERY_TIMEOUT_S)
+        replies = [r for r in session.get(P.key_join(run, GATE), payload=req, timeout=QUERY_TIMEOUT_S)
                    if r.ok is not None]
         assert len(replies) == 1, "the world did not answer the gate's join"
         reply, _, _ = P.decode(replies[0].ok.payload.to_bytes(), P.JoinReply)
@@ -180,7 +180,7 @@ def test_agents_and_world_take_100k_malformed_messages(procs, run_name, capsys):
 
         def query_join(data) -> None:
             nonlocal join_errors, join_sent
-            rs = list(session.get(P.key_world(run, "join"), payload=data, timeout=QUERY_TIMEOUT_S))
+            rs = list(session.get(P.key_join(run, None), payload=data, timeout=QUERY_TIMEOUT_S))
             assert all(r.ok is None for r in rs), "a malformed join request was accepted"
             join_errors += sum(1 for r in rs if r.err is not None and b"malformed" in r.err.payload.to_bytes())
             join_sent += 1

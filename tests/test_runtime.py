@@ -327,7 +327,7 @@ def test_garbage_is_counted_and_dropped_and_the_run_stays_bit_for_bit(procs, end
     join_payloads = garbage("join", 0, rng, 0) + [None]
     join_errors = 0
     for data in join_payloads:
-        replies = list(session.get(P.key_world(run, "join"), payload=data, timeout=5.0))
+        replies = list(session.get(P.key_join(run, None), payload=data, timeout=5.0))
         join_errors += sum(1 for r in replies if r.err is not None and b"malformed" in r.err.payload.to_bytes())
         assert all(r.ok is None for r in replies), "a garbage join request was accepted"
     sent_join = len(join_payloads)
@@ -382,7 +382,7 @@ def test_agent_without_a_world_exits_3_naming_the_join_key(procs, endpoint, run_
     assert elapsed <= NO_WORLD_EXIT_MAX_S, f"took {elapsed:.2f} s"
     assert "waiting for the world" in err, err
     error_lines = [ln for ln in err.splitlines() if "error:" in ln]
-    assert len(error_lines) == 1 and P.key_world(run_name, "join") in error_lines[0], err
+    assert len(error_lines) == 1 and P.key_join(run_name, None) in error_lines[0], err
     no_traceback(agent)
 
 
@@ -398,6 +398,13 @@ def test_agent_asking_for_an_id_in_use_is_refused(procs, endpoint, session, run_
     assert re.search(r"error:.*\bid 0\b", err), err
     no_traceback(second)
     assert first.poll() is None and alive_robots(session, run) == {0}, "the refused agent disturbed robot 0"
+    # the id in the key and in the request must agree (the key is what the router's ACL checks)
+    for key_id, asked in ((1, 0), (1, -1), (None, 1)):
+        req = P.encode(P.JoinRequest(robot=asked, nonce="mismatch"))
+        replies = list(session.get(P.key_join(run, key_id), payload=req, timeout=5.0))
+        assert [r.ok for r in replies] == [None], (key_id, asked)
+        assert b"malformed join request: asked on key" in replies[0].err.payload.to_bytes()
+    assert alive_robots(session, run) == {0}
 
 
 # --------------------------------------------------------------- 6. hunt up leaves nothing

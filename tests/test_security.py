@@ -225,23 +225,24 @@ def test_a_robot_query_on_wide_keys_gets_no_replies(sessions, run_name):
 
     def answer(query):
         queries.append(str(query.key_expr))
-        query.reply(k(run_name, "world/join"), b"join-reply")
+        query.reply(query.key_expr, b"join-reply")
 
-    world.declare_queryable(k(run_name, "world/join"), answer)
+    world.declare_queryable(k(run_name, "world/join/*"), answer)
     world.declare_queryable(k(run_name, "world/**"), lambda q: q.reply(k(run_name, "world/truth"), b"truth"))
     token = world.liveliness().declare_token(k(run_name, "world/alive"))
     robot = sessions("robot-1")
     hijacker = sessions("robot-2")  # a robot may not answer the join either
-    hijacker.declare_queryable(k(run_name, "world/join"), lambda q: q.reply(k(run_name, "world/join"), b"hijack"))
-    hijacker.declare_queryable(k(run_name, "**"), lambda q: q.reply(k(run_name, "world/join"), b"hijack"))
+    hijacker.declare_queryable(k(run_name, "world/join/*"), lambda q: q.reply(q.key_expr, b"hijack"))
+    hijacker.declare_queryable(k(run_name, "**"), lambda q: q.reply(k(run_name, "world/join/1"), b"hijack"))
     time.sleep(MATCH_S)
-    for key in ("**", "hunt/**", k(run_name, "**"), k(run_name, "world/*"), k(run_name, "world/truth")):
+    for key in ("**", "hunt/**", k(run_name, "**"), k(run_name, "world/*"), k(run_name, "world/truth"),
+                k(run_name, "world/join"), k(run_name, "world/join/*")):
         replies = list(robot.get(key, timeout=QUERY_TIMEOUT_S))
         assert replies == [], (key, [r.ok.payload.to_bytes() if r.ok else r.err for r in replies])
-    # control: the join query itself is answered, by the world only
-    replies = [r.ok.payload.to_bytes() for r in robot.get(k(run_name, "world/join"), timeout=QUERY_TIMEOUT_S) if r.ok]
+    # control: the join query for its own id is answered, by the world only
+    replies = [r.ok.payload.to_bytes() for r in robot.get(k(run_name, "world/join/1"), timeout=QUERY_TIMEOUT_S) if r.ok]
     assert replies == [b"join-reply"], replies
-    assert queries == [k(run_name, "world/join")]
+    assert queries == [k(run_name, "world/join/1")]
     # liveliness: only world/alive is visible to a robot
     tokens = {str(r.ok.key_expr) for r in robot.liveliness().get("**", timeout=QUERY_TIMEOUT_S) if r.ok}
     assert tokens == set()
@@ -270,7 +271,7 @@ def test_a_robot_cannot_publish_for_another_robot_or_the_world(sessions, run_nam
     sessions("robot-2").declare_subscriber(k(run_name, "world/clock"), inbox.cb("robot-2"))
     time.sleep(MATCH_S)
     forbidden = ["robot/2/actuate", "robot/2/radio", "robot/2/estimate", "robot/2/stats", "robot/0/actuate",
-                 "robot/1/sense", "robot/2/sense", "world/clock", "world/truth", "world/stats", "world/join",
+                 "robot/1/sense", "robot/2/sense", "world/clock", "world/truth", "world/stats", "world/join/1",
                  "log/world", "log/agent-2", "alive/robot/1", "recorder/alive"]
     own = ["robot/1/actuate", "robot/1/radio", "robot/1/estimate", "robot/1/stats", "log/agent-1"]
     pubs = {t: attacker.declare_publisher(k(run_name, t), congestion_control=BLOCK) for t in forbidden + own}
@@ -393,3 +394,27 @@ def test_hunt_up_with_access_control_equals_hunt_sim_and_leaves_no_credentials(p
     assert strip(a) == strip(c) and strip(b) == strip(c)
     assert a["messages"]["rejected"] == 0 and a["messages"]["late"] == 0
     assert list(private_tmp.iterdir()) == [], "hunt up left its credentials directory behind"
+
+
+def test_a_robot_cannot_ask_to_join_as_another_robot(sessions, run_name):
+    """The id a robot asks for is in the join key, so the router's ACL decides: robot-1 may
+    query world/join/1 only, not world/join/2 nor world/join/any (it cannot reserve another
+    robot's id, nor be handed one); the role-level user of a scaled service may ask for any."""
+    world = sessions("world")
+    queries = []
+
+    def answer(query):
+        queries.append(str(query.key_expr))
+        query.reply(query.key_expr, b"ok")
+
+    world.declare_queryable(k(run_name, "world/join/*"), answer)
+    robot1, role = sessions("robot-1"), sessions("robot")
+    time.sleep(MATCH_S)
+    for key in ("world/join/2", "world/join/0", "world/join/any", "world/join/10"):
+        assert list(robot1.get(k(run_name, key), timeout=QUERY_TIMEOUT_S)) == [], key
+    assert queries == [], "a query for another id reached the world"
+    assert [r.ok.payload.to_bytes() for r in robot1.get(k(run_name, "world/join/1"), timeout=QUERY_TIMEOUT_S)
+            if r.ok] == [b"ok"]
+    for key in ("world/join/2", "world/join/any"):
+        assert [r.ok.payload.to_bytes() for r in role.get(k(run_name, key), timeout=QUERY_TIMEOUT_S) if r.ok] == [b"ok"]
+    assert queries == [k(run_name, t) for t in ("world/join/1", "world/join/2", "world/join/any")]

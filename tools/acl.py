@@ -7,11 +7,11 @@ line) and applies a default-deny ACL built here from the user names alone:
     ----------  ----------------------------------------  ---------------------------------
     robot-<i>   robot/<i>/{radio,actuate,estimate,stats}  robot/<i>/sense, world/clock,
                 log/agent-<i>, log/agent                  liveliness of world/alive;
-                liveliness token alive/robot/<i>          replies of world/join (query)
-    robot       as robot-<i> for every id (role-level: the robots of one scaled compose
-                service share it, so they can impersonate each other)
+                liveliness token alive/robot/<i>          replies of world/join/<i> (query)
+    robot       as robot-<i> for every id, and world/join/any (role-level: the robots of
+                one scaled compose service share it, so they can impersonate each other)
     world       world/**, robot/*/sense, log/world;       robot/*/{actuate,radio}, the
-                the join queryable and its replies,       liveliness of alive/robot/* and
+                the join queryable world/join/*, replies  liveliness of alive/robot/* and
                 liveliness token world/alive              recorder/alive
     recorder    nothing but its token recorder/alive      every key and token of the run
     launcher    nothing                                   world/{truth,clock,stats},
@@ -101,12 +101,14 @@ def _robot_rules(p: str, rid: str, who: str) -> list[dict]:
     """Allow rules of one robot user; rid is its id or '*' (role-level)."""
     logs = [f"{p}/log/agent-{'$*' if rid == '*' else rid}", f"{p}/log/agent"]
     own_in = [f"{p}/robot/{rid}/sense", f"{p}/world/clock"]
+    join = [f"{p}/world/join/*"] if rid == "*" else [f"{p}/world/join/{rid}"]
     return [
         _rule(f"{who}-put", IN, ("put",), [*(f"{p}/robot/{rid}/{t}" for t in ROBOT_TOPICS_OUT), *logs]),
         _rule(f"{who}-sub", IN, ("declare_subscriber",), own_in),
         _rule(f"{who}-recv", OUT, ("put",), own_in),
-        _rule(f"{who}-join", IN, ("query",), [f"{p}/world/join"]),
-        _rule(f"{who}-join-reply", OUT, ("reply",), [f"{p}/world/join"]),
+        # the id is in the key: robot-<i> may ask for <i> only; the role may ask for any id
+        _rule(f"{who}-join", IN, ("query",), join),
+        _rule(f"{who}-join-reply", OUT, ("reply",), join),
         _rule(f"{who}-token", IN, ("liveliness_token",), [f"{p}/alive/robot/{rid}"]),
         _rule(f"{who}-world-alive", IN, ("declare_liveliness_subscriber", "liveliness_query"), [f"{p}/world/alive"]),
         _rule(f"{who}-world-alive-recv", OUT, ("liveliness_token", "reply"), [f"{p}/world/alive"]),
@@ -121,8 +123,8 @@ def _world_rules(p: str) -> list[dict]:
         _rule("world-put", IN, ("put",), [f"{p}/world/**", f"{p}/robot/*/sense", f"{p}/log/world"]),
         _rule("world-sub", IN, ("declare_subscriber",), robot_in),
         _rule("world-recv", OUT, ("put",), robot_in),
-        _rule("world-join", IN, ("declare_queryable", "reply"), [f"{p}/world/join"]),
-        _rule("world-join-query", OUT, ("query",), [f"{p}/world/join"]),
+        _rule("world-join", IN, ("declare_queryable", "reply"), [f"{p}/world/join/*"]),
+        _rule("world-join-query", OUT, ("query",), [f"{p}/world/join/*"]),
         _rule("world-token", IN, ("liveliness_token",), [f"{p}/world/alive"]),
         _rule("world-watch", IN, ("declare_liveliness_subscriber", "liveliness_query"), watch),
         _rule("world-watch-recv", OUT, ("liveliness_token", "reply"), watch),

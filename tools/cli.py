@@ -145,6 +145,26 @@ def _apply_credentials(args: argparse.Namespace) -> None:
         raise UsageError(str(e)) from None
 
 
+def _id_from_user(args: argparse.Namespace) -> None:
+    """A robot-<i> user can join as robot i only (the router's ACL allows its join query on
+    world/join/<i> alone): --id defaults to i, and another --id is a usage error."""
+    from agent.transport import ENV_USER
+    from tools.acl import AclError, user_role
+
+    user = os.environ.get(ENV_USER, "")
+    try:
+        role, rid = user_role(user) if user else (None, None)
+    except AclError:
+        return  # a user name this build does not know: the router decides
+    if role != "robot" or rid is None:
+        return
+    if args.id is None:
+        args.id = rid
+    elif args.id != rid:
+        raise UsageError(f"--id {args.id}: user {user!r} may join as robot {rid} only "
+                         f"(use --id {rid}, or that robot's credentials)")
+
+
 def _clock_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--clock",
@@ -243,7 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
         "the run ends. The robot sees only its own sense messages.",
     )
     agent.add_argument("--id", type=int, default=None, metavar="N",
-                       help="ask for robot id N (refused if in use; default: the world assigns one)")
+                       help="ask for robot id N (refused if in use; default: i for user robot-<i>, "
+                       "else the world assigns one)")
     _run_args(agent)
     _auth_args(agent)
     agent.add_argument("--join-timeout-s", type=float, default=30.0, metavar="S",
@@ -513,6 +534,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     if args.id is not None and args.id < 0:
         raise UsageError(f"--id must be >= 0, got {args.id}")
     _apply_credentials(args)
+    _id_from_user(args)
     from agent.node import main as agent_main
 
     return agent_main(args)

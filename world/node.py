@@ -1,7 +1,7 @@
 """`hunt world SCENARIO`: the world process. Thin shell around world.core.World.
 
 It owns the clock, membership and truth:
-  * join queryable hunt/<run>/world/join: assigns ids (lowest free if none asked), refuses an
+  * join queryable hunt/<run>/world/join/*: assigns ids (lowest free if none asked), refuses an
     id in use, replies with the scenario; the body is added at the first tick after the
     robot's liveliness token hunt/<run>/alive/robot/<id> appears;
   * a token that vanishes (process exited or killed) removes the body at the next tick;
@@ -189,6 +189,13 @@ class WorldNode:
             self.reject()
             query.reply_err(f"malformed join request: {exc}".encode())
             return
+        asked = str(query.key_expr).rsplit("/", 1)[-1]
+        if asked != (P.JOIN_ANY if req.robot < 0 else str(req.robot)):
+            # the key is what the router's ACL checked against the asker's user: it must agree
+            self.reject()
+            query.reply_err(f"malformed join request: asked on key .../join/{asked} for robot "
+                            f"{req.robot}".encode())
+            return
         rid, reason = self.members.assign(req.robot)
         reply = P.JoinReply(
             accepted=rid is not None,
@@ -198,7 +205,7 @@ class WorldNode:
             clock=self.clock,
         ) if rid is not None else P.JoinReply(False, 0, reason, {}, self.clock)
         try:
-            query.reply(P.key_world(self.run, "join"), P.encode(reply))
+            query.reply(query.key_expr, P.encode(reply))
         except zenoh.ZError as exc:  # the session is closing, or the asker went away
             log(f"join request {req.nonce}: the reply could not be sent ({exc})")
             return
@@ -403,7 +410,7 @@ class WorldNode:
         _LOG_SINK[:] = [(session, run)]
         token = session.liveliness().declare_token(P.key_world(run, "alive"))
         decl = [
-            session.declare_queryable(P.key_world(run, "join"), self._on_join),
+            session.declare_queryable(P.key_join(run, "*"), self._on_join),
             session.liveliness().declare_subscriber(P.key_alive(run, "*"), self._on_alive, history=True),
             session.declare_subscriber(P.key_robot(run, "*", "actuate"), self._on_actuate),
             session.declare_subscriber(P.key_robot(run, "*", "radio"), self._on_radio),
