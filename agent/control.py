@@ -11,6 +11,8 @@
 | Phi_d_dot   | its rate                                             | rad/s   | 34      |
 | beta        | far/near gain blend                                  | -       | 102     |
 | D           | R_it - (R_t + delta)                                 | m       | 101     |
+| a_s, R_s    | spring bound near the ring (ours, spring_accel_max)  | m/s^2, m| 100     |
+| d_g         | collision guard under the bound (ours)               | m       | 100     |
 
 Scalar functions use `math` (one robot per call: this is the per-tick hot path).
 Relative vectors follow Eq 99: r_ij = p_j - p_i, r_it = p_t - p_i.
@@ -42,22 +44,51 @@ def desired_acceleration(
 
     rel_team: (M, 4) rows [x_ij, x_dot_ij, y_ij, y_dot_ij] (teammate minus self), M >= 0.
     rel_target: (4,) [x_it, x_dot_it, y_it, y_dot_it];  a_t: (2,) target acceleration.
+
+    With control.spring_accel_max = a_s (ours, docs/RELIABILITY.md) the sum of the
+    robot-robot springs is scaled to |.| <= a_s while R_it < spring_bound_radius: near the
+    ring the spring is a spacing controller, and a command far beyond what the drive gives
+    (tau2_max / m = 1 m/s^2) throws robots out of the ring (after a radio partition ~20 m/s^2
+    were commanded, robots ended at 8-15 m). Damping and the target terms are never bounded.
+    The bound alone lets approaching robots come within 1.2-2 m (8 of 40 hunt/cover seeds),
+    so a teammate closer than control.spring_guard_m and closing still gets the part of the
+    spring below that distance, unbounded.
     """
     ax = 0.0
     ay = 0.0
     two_sided = c.robot_spring == "two_sided"
     rows = rel_team.tolist() if isinstance(rel_team, np.ndarray) else rel_team
-    for row in rows:
-        x, xd, y, yd = row[0], row[1], row[2], row[3]
-        R = math.hypot(x, y)
-        if R > 1e-9 and (two_sided or R < R_R):
-            s = c.kp * (R - R_R) / R  # k_p (R_ij - R_R) e_ij
-            ax += s * x
-            ay += s * y
-        ax += c.kd * xd  # k_d (q_dot_j - q_dot_i): always on
-        ay += c.kd * yd
     x, xd, y, yd = map(float, rel_target)
     R_it = math.hypot(x, y)
+    bound = c.spring_accel_max if c.spring_accel_max is not None and R_it < c.spring_bound_radius else None
+    sx = sy = 0.0  # the springs apart, to be bounded
+    guard = c.spring_guard_m if c.spring_guard_m is not None else 0.0
+    for row in rows:
+        jx, jxd, jy, jyd = row[0], row[1], row[2], row[3]
+        R = math.hypot(jx, jy)
+        if R > 1e-9 and (two_sided or R < R_R):
+            s = c.kp * (R - R_R) / R  # k_p (R_ij - R_R) e_ij
+            if bound is None:
+                ax += s * jx
+                ay += s * jy
+            else:
+                sx += s * jx
+                sy += s * jy
+                if R < guard and jx * jxd + jy * jyd < 0.0:
+                    # collision guard: a teammate closer than `guard` and closing keeps the
+                    # spring's part below `guard`, unbounded (k_p (R - guard) e_ij)
+                    g = c.kp * (R - guard) / R
+                    ax += g * jx
+                    ay += g * jy
+        ax += c.kd * jxd  # k_d (q_dot_j - q_dot_i): always on
+        ay += c.kd * jyd
+    if bound is not None:
+        mag = math.hypot(sx, sy)
+        if mag > bound:
+            sx *= bound / mag
+            sy *= bound / mag
+        ax += sx
+        ay += sy
     kp_t, kd_t = gain_blend(R_it, c)
     if R_it > 1e-9:
         s = kp_t * (R_it - c.R_t) / R_it

@@ -17,6 +17,8 @@ interpretation ledger). Derived quantities are properties, never stored defaults
 | k_t        | target.k_t            | escape force gain, Eq 40                  | N m       | Table 1       |
 | sigma_t    | target.sigma_t        | force noise on target dynamics            | N sqrt(s) | Table 1       |
 | k_p, k_d   | control.kp, kd        | robot-robot spring / damper, Eq 100       | 1/s^2, 1/s| Table 1       |
+| a_s, R_s   | control.spring_accel_max, spring_bound_radius | bound on the Eq 100 springs near the ring | m/s^2, m | ours |
+| d_g        | control.spring_guard_m | collision guard under the spring bound    | m         | ours          |
 | k_p1^t ... | control.kp_t_far ...  | robot-target gains far / near, Eq 103     | 1/s^2, 1/s| Table 1       |
 | delta, a   | control.delta, a      | gain switching, Eqs 101-102               | m, 1/sqrt(m) | Table 1    |
 | k_Phi      | control.k_phi         | steering loop gain, Eq 35                 | 1/s       | Table 1       |
@@ -113,6 +115,9 @@ class ControlParams:
     spacing: str = "by_count"  # by_count (ours: 2 R_t sin(pi/N), N = 1 + teammates heard) | fixed (paper)
     group_memory_s: float = 0.0  # s: a teammate whose filter timed out still counts in N (by_count) this long after its last packet (ours)
     robot_spring: str = "one_sided"  # one_sided (text after Eq 103) | two_sided (Eq 100 literal)
+    spring_accel_max: float | None = 1.0  # a_s, m/s^2: |sum of the Eq 100 springs| <= a_s while R_it < spring_bound_radius (ours, 1.0 = tau2_max / m; "none": unbounded, Eq 100 literal)
+    spring_guard_m: float | None = 2.5  # d_g, m: with the bound, a teammate closer than d_g and closing gets k_p (R_ij - d_g) e_ij on top, unbounded (ours, L + 0.5 m; "none": no guard)
+    spring_bound_radius: float = 11.0  # R_s, m: the spring bound applies while R_it < R_s (= R_t + 3 delta; beyond, the full spring keeps approaching robots apart)
     desired_velocity: str = "own_plus_accel"  # own_plus_accel | integrated (literal)
     steering_law: str = "smooth"  # smooth (ours) | paper (Eqs 31-35 literal)
     tau2_with_saturated_tau1: bool = True  # ours; False: Eq 26 with the ideal tau1 (literal)

@@ -137,6 +137,7 @@ POSITIVE = (
     "target.m_t",
     "control.k_phi", "control.R_t", "control.R_R", "control.cover_factor",
     "control.hunt_slack", "control.horizon_s", "control.brake_time_s",
+    "control.spring_accel_max", "control.spring_bound_radius", "control.spring_guard_m",
     "estimator.teammate_timeout_s",
     "radio.max_range_m",
 )  # fmt: skip

@@ -28,7 +28,8 @@ LITERAL = [
     ("teammate_accel_noise = 0 (Eq 59)", ["estimator.teammate_accel_noise=0.0"]),
     ("tau2_with_saturated_tau1 = false", ["control.tau2_with_saturated_tau1=false"]),
     ("desired_velocity = integrated", ["control.desired_velocity=integrated"]),
-    ("robot_spring = two_sided (Eq 100)", ["control.robot_spring=two_sided"]),
+    ("robot_spring = two_sided (Eq 100)", ["control.robot_spring=two_sided", "control.spring_accel_max=none"]),
+    ("spring_accel_max = none (Eq 100 unbounded)", ["control.spring_accel_max=none"]),
     ("steering_stop = false", ["robot.steering_stop=false"]),
     ("gains of the Section 8 sentence", [
         "control.kp_t_far=3.0", "control.kd_t_far=3.0", "control.kp_t_near=0.5", "control.kd_t_near=4.0",
@@ -36,6 +37,7 @@ LITERAL = [
     ("all literal (safe set)", [
         "control.steering_law=paper", "control.spacing=fixed", "control.hunt_slack=1.0",
         "estimator.teammate_accel_noise=0.0", "control.tau2_with_saturated_tau1=false",
+        "control.spring_accel_max=none",
     ]),
 ]
 

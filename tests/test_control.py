@@ -173,8 +173,9 @@ def test_gain_blend_far_near_monotone():
 
 
 def test_desired_acceleration_closed_form():
-    c1 = ControlParams()
-    c2 = ControlParams(robot_spring="two_sided")
+    # Eq 100 as printed: no bound on the springs (the bound is tested below)
+    c1 = ControlParams(spring_accel_max=None)
+    c2 = ControlParams(robot_spring="two_sided", spring_accel_max=None)
     R_R = 7.0
     # teammate A: 10 m out along +x (farther than R_R), moving (0.3, -0.2) relative
     # teammate B: 4 m out along +y (closer than R_R), no relative motion
@@ -213,6 +214,57 @@ def test_one_sided_spring_is_damping_only_beyond_R_R():
         alone = control.desired_acceleration(np.zeros((0, 4)), tgt, (0.0, 0.0), 7.0, c)
         diff = np.subtract(with_mate, alone)
         np.testing.assert_allclose(diff, c.kd * vel, atol=ACC_TOL)
+
+
+def test_spring_bound_near_the_ring_scales_only_the_springs():
+    """control.spring_accel_max (ours): within spring_bound_radius of the target the sum of the
+    Eq 100 springs is scaled to |.| <= a_s; damping and target terms are unchanged; beyond
+    the radius, and with "none", Eq 100 as printed."""
+    c = ControlParams()
+    literal = ControlParams(spring_accel_max=None)
+    assert (c.spring_accel_max, c.spring_bound_radius) == (1.0, 11.0)
+    R_R = 6.7
+    # two teammates 2.5 m away (a re-merge after a partition): springs 6 (2.5 - 6.7) each,
+    # |sum| = 44 m/s^2 unbounded; relative velocities (0.3, -0.2) and (0.0, 0.1)
+    team = np.array([[2.5, 0.3, 0.0, -0.2], [0.0, 0.0, 2.5, 0.1]])
+    a_t = (0.05, -0.02)
+    no_springs = ControlParams(kp=0.0, spring_accel_max=None)
+    for R_it, bounded in ((5.0, True), (10.9, True), (11.1, False), (30.0, False)):
+        tgt = np.array([0.0, 0.1, -R_it, 0.2])  # target straight down -y, away from both
+        got = np.array(control.desired_acceleration(team, tgt, a_t, R_R, c))
+        rest = np.array(control.desired_acceleration(team, tgt, a_t, R_R, no_springs))
+        full = np.array(control.desired_acceleration(team, tgt, a_t, R_R, literal))
+        springs = full - rest
+        assert np.hypot(*springs) == pytest.approx(c.kp * (R_R - 2.5) * math.sqrt(2.0), rel=1e-12)
+        if bounded:
+            np.testing.assert_allclose(got - rest, springs / np.hypot(*springs) * c.spring_accel_max, atol=ACC_TOL)
+        else:
+            np.testing.assert_array_equal(got, full)
+    # a spring sum already within the bound is left as it is: one teammate 6.6 m away
+    near = np.array([[6.6, 0.0, 0.0, 0.0]])
+    tgt = np.array([0.0, 0.0, -5.0, 0.0])
+    np.testing.assert_allclose(control.desired_acceleration(near, tgt, (0.0, 0.0), R_R, c),
+                               control.desired_acceleration(near, tgt, (0.0, 0.0), R_R, literal), atol=ACC_TOL)
+
+
+def test_collision_guard_under_the_bound_acts_on_closing_teammates_only():
+    """control.spring_guard_m = d_g (ours): under the spring bound, a teammate nearer than d_g
+    and closing adds k_p (R - d_g) e_ij, unbounded; one moving away, or d_g = "none", does not."""
+    c = ControlParams()
+    no_guard = ControlParams(spring_guard_m=None)
+    assert c.spring_guard_m == 2.5
+    R_R = 6.7
+    tgt = np.array([0.0, 0.0, -5.0, 0.0])  # inside spring_bound_radius: the bound is on
+    for vx, guarded in ((-0.4, True), (0.4, False), (0.0, False)):
+        team = np.array([[1.5, vx, 0.0, 0.0]])  # 1.5 m along +x, closing when vx < 0
+        got = np.array(control.desired_acceleration(team, tgt, (0.0, 0.0), R_R, c))
+        base = np.array(control.desired_acceleration(team, tgt, (0.0, 0.0), R_R, no_guard))
+        expected = np.array([c.kp * (1.5 - 2.5), 0.0]) if guarded else np.zeros(2)
+        np.testing.assert_allclose(got - base, expected, atol=ACC_TOL)
+    # beyond d_g nothing is added, closing or not
+    team = np.array([[2.6, -0.4, 0.0, 0.0]])
+    np.testing.assert_array_equal(control.desired_acceleration(team, tgt, (0.0, 0.0), R_R, c),
+                                  control.desired_acceleration(team, tgt, (0.0, 0.0), R_R, no_guard))
 
 
 # --------------------------------------------------------------------------- smooth law
