@@ -113,7 +113,7 @@ class ControlParams:
     hunt_slack: float = 0.95  # ours: hunting R_R = slack * 2 R_t sin(pi/N) (literal: 1.0)
     # interpretations (docs/PAPER.md); each has a value that selects the literal paper reading
     spacing: str = "by_count"  # by_count (ours: 2 R_t sin(pi/N), N = 1 + teammates heard) | fixed (paper)
-    group_memory_s: float = 0.0  # s: a teammate whose filter timed out still counts in N (by_count) this long after its last packet (ours)
+    group_memory_s: float = 30.0  # s: a teammate whose filter timed out still counts in N (by_count) this long after its last packet (ours: a radio outage is not a departure; 0 = off)
     robot_spring: str = "one_sided"  # one_sided (text after Eq 103) | two_sided (Eq 100 literal)
     spring_accel_max: float | None = 1.0  # a_s, m/s^2: |sum of the Eq 100 springs| <= a_s while R_it < spring_bound_radius (ours, 1.0 = tau2_max / m; "none": unbounded, Eq 100 literal)
     spring_guard_m: float | None = 2.5  # d_g, m: with the bound, a teammate closer than d_g and closing gets k_p (R_ij - d_g) e_ij on top, unbounded (ours, L + 0.5 m; "none": no guard)

@@ -40,7 +40,7 @@ CONFIGS = [
     ("other", "range 12 m", ["radio.max_range_m=12.0"]),
     ("partition", "no partition", [LAST_40_S]),
     ("partition", "{0,1} vs {2,3}, 40-60 s", [LAST_40_S, CUT]),
-    ("partition", "same, group_memory_s = 60", [LAST_40_S, CUT, "control.group_memory_s=60.0"]),
+    ("partition", "same, group_memory_s = 0 (off)", [LAST_40_S, CUT, "control.group_memory_s=0.0"]),
 ]
 
 

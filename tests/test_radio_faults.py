@@ -162,15 +162,11 @@ def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(seed):
 
 # Seed 2 used to miss the bar (0.329): the one-sided spring, unbounded, threw robots out of
 # the ring when R_R jumped at the partition's start and when the pairs re-merged (~20 m/s^2
-# commanded); control.spring_accel_max (ours) bounds it near the ring. The bound alone lets
-# robots collide on 8 of 40 ordinary hunt/cover seeds, so a collision guard
-# (control.spring_guard_m) keeps the spring for closing teammates nearer than 2.5 m; with it
-# seed 1 ends at 0.112 (9 of seeds 1-10 pass). Open; docs/RELIABILITY.md.
-@pytest.mark.parametrize(
-    "seed",
-    [pytest.param(1, marks=pytest.mark.xfail(strict=True, reason="open: 0.112 with the guard, docs/RELIABILITY.md")),
-     2, 3],
-)
+# commanded). Three defaults (ours, docs/PAPER.md rows 24-25) make every seed of 1-10 re-form:
+# control.group_memory_s (a teammate unheard for a while still counts in N: no R_R jump),
+# spring_accel_max (the spring bounded near the ring) and spring_guard_m (a collision guard
+# under the bound). Numbers: docs/RELIABILITY.md.
+@pytest.mark.parametrize("seed", SEEDS)
 def test_after_a_partition_the_group_reforms(seed):
     _, log = _partition_run(seed)
     enc = summarize(log)["encirclement_error"]
@@ -192,10 +188,12 @@ def test_bad_spring_bound_keys_are_refused_by_name(key, value, message):
     assert scenario_from_dict({"control": {"spring_accel_max": "none"}}).control.spring_accel_max is None
 
 
-def test_without_the_spring_bound_seed_2_does_not_reform():
-    """The literal Eq 100 (spring_accel_max = "none") on seed 2: the robots thrown out at the
-    re-merge are still 6.7 and 7.1 m from the target on average (0.329; with the bound 0.051)."""
-    sc = load_scenario("hunt", sets=[LAST_40_S, CUT, "control.spring_accel_max=none"], seed=2)
+def test_without_the_spring_bound_and_group_memory_seed_2_does_not_reform():
+    """The previous defaults (Eq 100 spring unbounded, group_memory_s = 0) on seed 2: the
+    robots thrown out at the re-merge are still 6.7 and 7.1 m from the target on average
+    (0.329; the defaults: 0.029). Either key alone is not enough (docs/RELIABILITY.md)."""
+    sc = load_scenario("hunt", sets=[LAST_40_S, CUT, "control.spring_accel_max=none", "control.group_memory_s=0"],
+                       seed=2)
     s = summarize(run(sc))
     assert s["encirclement_error"] > 3 * ENCIRCLEMENT_BAR, s["encirclement_error"]
     assert max(s["distance_to_target_m"]["per_robot_mean"]) > 7.0, s["distance_to_target_m"]
