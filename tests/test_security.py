@@ -116,6 +116,19 @@ def k(run: str, tail: str) -> str:
     return f"hunt/{run}/{tail}"
 
 
+def join_queryable(world: zenoh.Session, run: str, answer: bytes) -> list[str]:
+    """A stand-in for the world's join queryable on world/join/*: answers `answer` on the
+    asked key; returns the list of the keys it was asked on (filled as queries arrive)."""
+    queries: list[str] = []
+
+    def on_query(query):
+        queries.append(str(query.key_expr))
+        query.reply(query.key_expr, answer)
+
+    world.declare_queryable(k(run, "world/join/*"), on_query)
+    return queries
+
+
 # ------------------------------------------------------------------ the ACL as data
 
 
@@ -221,13 +234,7 @@ def test_a_robot_receives_no_truth_and_no_other_robots_sense(sessions, run_name)
 
 def test_a_robot_query_on_wide_keys_gets_no_replies(sessions, run_name):
     world = sessions("world")
-    queries = []
-
-    def answer(query):
-        queries.append(str(query.key_expr))
-        query.reply(query.key_expr, b"join-reply")
-
-    world.declare_queryable(k(run_name, "world/join/*"), answer)
+    queries = join_queryable(world, run_name, b"join-reply")
     world.declare_queryable(k(run_name, "world/**"), lambda q: q.reply(k(run_name, "world/truth"), b"truth"))
     token = world.liveliness().declare_token(k(run_name, "world/alive"))
     robot = sessions("robot-1")
@@ -401,13 +408,7 @@ def test_a_robot_cannot_ask_to_join_as_another_robot(sessions, run_name):
     query world/join/1 only, not world/join/2 nor world/join/any (it cannot reserve another
     robot's id, nor be handed one); the role-level user of a scaled service may ask for any."""
     world = sessions("world")
-    queries = []
-
-    def answer(query):
-        queries.append(str(query.key_expr))
-        query.reply(query.key_expr, b"ok")
-
-    world.declare_queryable(k(run_name, "world/join/*"), answer)
+    queries = join_queryable(world, run_name, b"ok")
     robot1, role = sessions("robot-1"), sessions("robot")
     time.sleep(MATCH_S)
     for key in ("world/join/2", "world/join/0", "world/join/any", "world/join/10"):
