@@ -28,16 +28,25 @@ RUN set -eu; \
 COPY . /src
 RUN /opt/venv/bin/pip install -q $(cat /wheels/pip-args) --no-deps /src \
     && /opt/venv/bin/hunt --help >/dev/null
+# compile the estimator's kernels into numba's cache now (seconds each, else in every robot
+# container on its first start); the directory stays writable for the hunt user, since numba
+# only uses a cache directory it can write to
+RUN mkdir -p /opt/numba-cache \
+    && NUMBA_CACHE_DIR=/opt/numba-cache /opt/venv/bin/python -c \
+        'from agent import kernels; assert kernels.available(), kernels.why_not(); kernels.warm()'
 
 FROM ${BASE_IMAGE}
 COPY --from=build /opt/venv /opt/venv
+COPY --from=build /opt/numba-cache /opt/numba-cache
 COPY docker/entrypoint.sh docker/probe.py /opt/hunt-docker/
 RUN set -eu; \
     chmod 0755 /opt/hunt-docker/entrypoint.sh; \
     (getent group hunt >/dev/null || groupadd --gid 1000 hunt); \
     (getent passwd hunt >/dev/null || useradd --uid 1000 --gid 1000 --create-home --shell /bin/sh hunt); \
-    mkdir -p /runs /scenarios && chown hunt:hunt /runs
-ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 HOME=/home/hunt
+    mkdir -p /runs /scenarios && chown hunt:hunt /runs; \
+    chown -R hunt:hunt /opt/numba-cache
+ENV PATH=/opt/venv/bin:$PATH PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 HOME=/home/hunt \
+    NUMBA_CACHE_DIR=/opt/numba-cache
 USER hunt
 WORKDIR /home/hunt
 EXPOSE 7447

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from agent import model
+from agent import kernels, model
 from agent.params import EstimatorParams, RobotParams, SensorParams, TargetParams
 
 _I8 = np.eye(8)
@@ -393,6 +393,10 @@ class TeammateBank:
         self._R2_payload = np.diag([0.0, 0.0, s.sigma_theta**2, s.sigma_v**2, s.sigma_phi**2])
         self._packs: dict[str, tuple] = {}  # see _pack
         self._fused = None  # (key, buffers) of _update_predict, see _fused_buffers
+        # the compiled path's constants (agent.kernels.bank_update_predict)
+        self._k_sensor = np.array([s.p0, s.alpha, s.sigma_psi, s.sigma_p, s.sigma_theta, s.sigma_v, s.sigma_phi])
+        self._k_robot = np.array(model._constants(robot), dtype=float)
+        self.compiled = kernels.available()  # False: the numpy reference path only (tests set it)
 
     def _init_filter(self, rec: Reception, own_vel_prev) -> tuple[np.ndarray, np.ndarray]:
         """Start a filter from one reception: invert Eq 43 for range, payload for the rest."""
@@ -514,7 +518,24 @@ class TeammateBank:
         """The update of every filter with zs (Eqs 69-70) and the prediction to t_k (Eq 71)
         with the Joseph form and the prediction as one product (_joseph_predict); with
         target_update = (target, z), target.update(z) rides in the same stack as an extra,
-        zero-padded filter with F = I and Q = 0 (see _TARGET_H_PADDED)."""
+        zero-padded filter with F = I and Q = 0 (see _TARGET_H_PADDED).
+
+        With the compiled kernels (agent.kernels) the teammate filters run there and the
+        target's update on its own (the same math); an innovation covariance the kernel
+        cannot factor sends the tick to this reference path, which raises as it always did."""
+        if self.compiled:
+            M = len(zs)
+            tau = np.array(taus, dtype=float)
+            x_out, P_out = np.empty((M, 8)), np.empty((M, 8, 8))
+            if kernels.bank_update_predict(
+                np.ascontiguousarray(self.x), np.ascontiguousarray(self.P), np.array(zs, dtype=float), tau,
+                float(own_acc_prev[0]), float(own_acc_prev[1]), self._k_sensor, self._k_robot, float(self.dt),
+                self.Q, x_out, P_out,
+            ):
+                if target_update is not None:
+                    target_update[0].update(target_update[1])
+                self.x, self.P, self.tau = x_out, P_out, tau
+                return
         M = len(zs)
         n = M if target_update is None else M + 1
         key = (M, n, self.dt)

@@ -24,6 +24,7 @@ import uuid
 
 import zenoh
 
+from agent import kernels
 from agent import protocol as P
 from agent.brain import Brain
 from agent.scenario import ScenarioError, scenario_from_dict
@@ -149,6 +150,11 @@ class AgentNode:
             session.declare_subscriber(P.key_world(run, "clock"), self._on_clock),
             session.liveliness().declare_subscriber(P.key_world(run, "alive"), self._on_world_alive),
         ]
+        # compile / load the estimator's kernels before asking for a body: the first compile
+        # takes seconds, and a lockstep world would count those ticks as missed
+        took = kernels.warm()
+        if took > 1.0:
+            log(self.robot, f"compiled the estimator kernels in {took:.1f} s (cached for later runs)")
         reply = self.join(session)
         if reply is None:
             if self.stop.is_set():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 
 import numpy as np
 import pytest
@@ -15,7 +16,7 @@ from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agent import model
+from agent import kernels, model
 from agent.brain import Brain
 from agent.estimate import (
     TARGET_H,
@@ -258,8 +259,24 @@ ROBOTS_FOUR = (
 )
 
 
-def test_teammate_bank_equals_filterpy_ekf():
+@pytest.fixture(params=["reference", "compiled"])
+def bank_path(request):
+    """Both teammate-bank paths: numpy (reference) and agent.kernels (compiled, the default)."""
+    if request.param == "compiled" and not kernels.available():
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"the compiled kernels must run in CI: {kernels.why_not()}")
+        pytest.skip(f"compiled kernels off: {kernels.why_not()}")
+    return request.param == "compiled"
+
+
+def make_bank(compiled: bool) -> TeammateBank:
     bank = TeammateBank(RP, S, EP, DT)
+    bank.compiled = compiled
+    return bank
+
+
+def test_teammate_bank_equals_filterpy_ekf(bank_path):
+    bank = make_bank(bank_path)
     ekf = EulerEKF(dim_x=8, dim_z=5)
     Q = teammate_Q(EP, DT)
     started = False
@@ -337,9 +354,9 @@ def test_target_filter_equals_filterpy_ekf():
     np.testing.assert_array_equal(TARGET_H, H81)
 
 
-def test_batched_bank_equals_single_filters():
-    full = TeammateBank(RP, S, EP, DT)
-    singles = {j: TeammateBank(RP, S, EP, DT) for j in (1, 2, 3)}
+def test_batched_bank_equals_single_filters(bank_path):
+    full = make_bank(bank_path)
+    singles = {j: make_bank(bank_path) for j in (1, 2, 3)}
     prev = None
     checked = 0
     for k, senses, _ in world_ticks(ROBOTS_FOUR, steps=200, seed=7):

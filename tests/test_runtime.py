@@ -177,10 +177,12 @@ def test_robots_join_and_leave_a_running_world(procs, endpoint, session, run_nam
     run, ep = run_name, endpoint
     watch, collector, stats = ClockWatch(), Collector(), StatsWatch()
     event_wall: dict[tuple[int, str], float] = {}
+    latest_truth_t = [0.0]  # simulated time of the newest truth: the clock comes once per second
 
     def on_truth(sample):
         collector.on_truth(sample)
         msg, _, _ = P.decode(sample.payload.to_bytes(), P.Truth)
+        latest_truth_t[0] = max(latest_truth_t[0], msg.t_s)
         for _, rid, kind in msg.events:
             event_wall.setdefault((rid, kind), time.monotonic())
 
@@ -201,7 +203,10 @@ def test_robots_join_and_leave_a_running_world(procs, endpoint, session, run_nam
     join_wall_s = event_wall[(3, "join")] - newcomer.t_start
     watch.wait_until(lambda c: c.t_s >= KILL_AT_S, RUN_TIMEOUT_S, f"the clock to pass {KILL_AT_S} s")
     victim = 1
-    t_kill = watch.latest().t_s
+    # the simulated time at the kill: the newest truth (tick k-1's truth leaves during tick
+    # k), not the clock, which is published once per simulated second: a lockstep world
+    # running at 20-40x real time is up to a second past its last clock message
+    t_kill = latest_truth_t[0]
     first[victim].signal(signal.SIGKILL)
     kill_wall = time.monotonic()
 

@@ -1,0 +1,220 @@
+"""The numba definitions behind agent.kernels (imported only when the kernels are on; see
+agent.kernels for what they compute and why). Module-level functions, so that numba's
+on-disk cache can hold them."""
+
+import math
+
+import numba
+import numpy as np
+
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
+
+
+@_jit
+def _chol_inv5(S, out):  # pragma: no cover - compiled
+    """out = S^-1 for a symmetric positive-definite (5, 5) S by Cholesky. False if S is
+    not positive definite (or not finite): the caller then runs the reference path."""
+    L = np.zeros((5, 5))
+    for j in range(5):
+        s = S[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:  # also catches NaN
+            return False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, 5):
+            t = S[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    # Linv lower triangular, then S^-1 = Linv' Linv
+    Li = np.zeros((5, 5))
+    for i in range(5):
+        Li[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            t = 0.0
+            for k in range(j, i):
+                t -= L[i, k] * Li[k, j]
+            Li[i, j] = t / L[i, i]
+    for i in range(5):
+        for j in range(i, 5):
+            t = 0.0
+            for k in range(j, 5):
+                t += Li[k, i] * Li[k, j]
+            out[i, j] = t
+            out[j, i] = t
+    return True
+
+@_jit
+def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out):  # pragma: no cover
+    """Update every filter m with z[m] and predict it to the next tick with tau[m].
+
+    x (M, 8), P (M, 8, 8): the filters; z (M, 5): [P cos Psi, P sin Psi, theta, v, Phi]
+    (Eqs 44, 53); tau (M, 2): the senders' applied torques; (ax, ay): robot i's own
+    acceleration over the step (the G term, Eq 65); sensor = [p0, alpha, sigma_psi,
+    sigma_p, sigma_theta, sigma_v, sigma_phi]; robot = [m, d, k1]; Q (8, 8) = R_1^ij.
+    Writes x_out, P_out; returns False (outputs undefined) if some innovation
+    covariance is not positive definite.
+    """
+    p0, alpha, sg_psi, sg_p = sensor[0], sensor[1], sensor[2], sensor[3]
+    r_th, r_v, r_ph = sensor[4] * sensor[4], sensor[5] * sensor[5], sensor[6] * sensor[6]
+    m_, d, k1 = robot[0], robot[1], robot[2]
+    two_pi = 2.0 * math.pi
+    M = x.shape[0]
+    H = np.zeros((5, 8))
+    H[2, 4] = H[3, 6] = H[4, 7] = 1.0
+    R = np.zeros((5, 5))
+    R[2, 2], R[3, 3], R[4, 4] = r_th, r_v, r_ph
+    PHt = np.empty((8, 5))
+    S = np.empty((5, 5))
+    Si = np.empty((5, 5))
+    K = np.empty((8, 5))
+    A = np.empty((8, 8))
+    T = np.empty((8, 8))
+    Pu = np.empty((8, 8))
+    F = np.empty((8, 8))
+    xp = np.empty(8)
+    y = np.empty(5)
+    for n in range(M):
+        rx, ry = x[n, 0], x[n, 2]
+        # Eqs 43, 47, 52-60 at the estimate (as estimate._teammate_terms)
+        Rr = math.hypot(rx, ry)
+        lnR = math.log(Rr)
+        Pw = p0 + alpha * lnR
+        zx, zy = Pw * rx / Rr, Pw * ry / Rr
+        R2 = rx * rx + ry * ry
+        R3 = R2 * Rr
+        h00 = (ry * ry * Pw + alpha * rx * rx) / R3
+        h02 = -rx * ry * (p0 + alpha * (lnR - 1.0)) / R3
+        h12 = (rx * rx * Pw + alpha * ry * ry) / R3
+        c, sn = rx / Rr, ry / Rr
+        q11, q12 = -sn * Pw * sg_psi, c * sg_p
+        q21, q22 = c * Pw * sg_psi, sn * sg_p
+        w1, w2 = -sn * sg_psi * sg_p, c * sg_psi * sg_p
+        R[0, 0] = q11 * q11 + q12 * q12 + w1 * w1
+        R[0, 1] = R[1, 0] = q11 * q21 + q12 * q22 + w1 * w2
+        R[1, 1] = q21 * q21 + q22 * q22 + w2 * w2
+        H[0, 0], H[0, 2], H[1, 0], H[1, 2] = h00, h02, h02, h12
+        # residual, body angle wrapped to (-pi, pi] (estimate._wrap_scalar)
+        y[0] = z[n, 0] - zx
+        y[1] = z[n, 1] - zy
+        w = (z[n, 2] - x[n, 4] + math.pi) % two_pi - math.pi
+        y[2] = math.pi if w == -math.pi else w
+        y[3] = z[n, 3] - x[n, 6]
+        y[4] = z[n, 4] - x[n, 7]
+        # S = H P H' + R, K = P H' S^-1
+        for i in range(8):
+            for j in range(5):
+                t = 0.0
+                for k in range(8):
+                    t += P[n, i, k] * H[j, k]
+                PHt[i, j] = t
+        for i in range(5):
+            for j in range(5):
+                t = R[i, j]
+                for k in range(8):
+                    t += H[i, k] * PHt[k, j]
+                S[i, j] = t
+        for i in range(5):  # symmetric by construction; make it exactly so
+            for j in range(i + 1, 5):
+                S[i, j] = S[j, i] = 0.5 * (S[i, j] + S[j, i])
+        if not _chol_inv5(S, Si):
+            return False
+        for i in range(8):
+            for j in range(5):
+                t = 0.0
+                for k in range(5):
+                    t += PHt[i, k] * Si[k, j]
+                K[i, j] = t
+        for i in range(8):
+            t = x[n, i]
+            for k in range(5):
+                t += K[i, k] * y[k]
+            xp[i] = t
+        # Joseph form: Pu = A P A' + K R K', A = I - K H
+        for i in range(8):
+            for j in range(8):
+                t = 1.0 if i == j else 0.0
+                for k in range(5):
+                    t -= K[i, k] * H[k, j]
+                A[i, j] = t
+        for i in range(8):
+            for j in range(8):
+                t = 0.0
+                for k in range(8):
+                    t += A[i, k] * P[n, k, j]
+                T[i, j] = t
+        for i in range(8):
+            for j in range(i, 8):
+                t = 0.0
+                for k in range(8):
+                    t += T[i, k] * A[j, k]
+                u = 0.0
+                for a in range(5):
+                    kr = 0.0
+                    for b in range(5):
+                        kr += K[i, b] * R[b, a]
+                    u += kr * K[j, a]
+                Pu[i, j] = Pu[j, i] = t + u
+        # F = I + df/dX dt and f at the posterior (Eqs 17, 61, 66, 67; model._rates_a,
+        # model._jacobian_a with the coefficients of model._coefficients_cs)
+        theta, v, phi = xp[4], xp[6], xp[7]
+        tau1, tau2 = tau[n, 0], tau[n, 1]
+        ct, st, cp, sp = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
+        a1 = cp * ct - st * sp * 0.5
+        a2 = st * cp + ct * sp * 0.5
+        a3 = sp / (2.0 * d)
+        a4 = sp * ct + st * cp * 0.5
+        a5 = st * sp - ct * cp * 0.5
+        a6 = a1 * a1 + a2 * a2 + k1 * d * a3 * a3
+        a7 = k1 * cp * 0.5 * a3 - a5 * a2 - a4 * a1
+        vv, tv, r7, t2 = v * v, tau1 * v, a7 / a6, tau2 / (m_ * a6)
+        v_dot = (tau2 / m_ - tv * a7) / a6
+        x_dd = -vv * a2 * a3 - tv * (a1 * r7 + a4) + t2 * a1
+        y_dd = vv * a1 * a3 - tv * (a2 * r7 + a5) + t2 * a2
+        th_dd = tv * (cp / (2.0 * d) - a3 * r7) + t2 * a3
+        a3_p = cp / (2.0 * d)
+        a6_p = -2.0 * (a1 * a4 + a2 * a5) + 2.0 * k1 * d * a3 * a3_p
+        a7_p = k1 / 2.0 * (-sp * a3 + cp * a3_p) - (a2 * a2 - a5 * a5) - (a1 * a1 - a4 * a4)
+        inv6 = 1.0 / a6
+        vdj = (tau2 / m_ - tv * a7) * inv6
+        vd_v = -tau1 * a7 * inv6
+        vd_p = -(tv * a7_p + vdj * a6_p) * inv6
+        for i in range(8):
+            for j in range(8):
+                F[i, j] = 1.0 if i == j else 0.0
+        F[0, 1] = F[2, 3] = F[4, 5] = dt
+        F[1, 4] = (-vdj * a2 + tv * a5 - vv * a3 * a1) * dt
+        F[1, 6] = (vd_v * a1 - tau1 * a4 - 2.0 * v * a3 * a2) * dt
+        F[1, 7] = (vd_p * a1 - vdj * a4 - tv * a1 - vv * (a3_p * a2 - a3 * a5)) * dt
+        F[3, 4] = (vdj * a1 - tv * a4 - vv * a3 * a2) * dt
+        F[3, 6] = (vd_v * a2 - tau1 * a5 + 2.0 * v * a3 * a1) * dt
+        F[3, 7] = (vd_p * a2 - vdj * a5 - tv * a2 + vv * (a3_p * a1 - a3 * a4)) * dt
+        F[5, 6] = (vd_v * a3 + tau1 * a3_p) * dt
+        F[5, 7] = (vd_p * a3 + vdj * a3_p - tv * sp / (2.0 * d)) * dt
+        F[6, 6] = 1.0 + vd_v * dt
+        F[6, 7] = vd_p * dt
+        # x' = x+ + f dt (Eq 19), f = relative_fx (Eq 66: own acceleration subtracted)
+        x_out[n, 0] = xp[0] + dt * xp[1]
+        x_out[n, 1] = xp[1] + dt * (x_dd - ax)
+        x_out[n, 2] = xp[2] + dt * xp[3]
+        x_out[n, 3] = xp[3] + dt * (y_dd - ay)
+        x_out[n, 4] = xp[4] + dt * xp[5]
+        x_out[n, 5] = xp[5] + dt * th_dd
+        x_out[n, 6] = xp[6] + dt * v_dot
+        x_out[n, 7] = xp[7] + dt * tau1
+        # P' = F Pu F' + Q
+        for i in range(8):
+            for j in range(8):
+                t = 0.0
+                for k in range(8):
+                    t += F[i, k] * Pu[k, j]
+                T[i, j] = t
+        for i in range(8):
+            for j in range(i, 8):
+                t = Q[i, j]
+                for k in range(8):
+                    t += T[i, k] * F[j, k]
+                P_out[n, i, j] = t
+                P_out[n, j, i] = t
+    return True

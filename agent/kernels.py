@@ -1,0 +1,83 @@
+"""Compiled kernels (numba) for the robot's per-tick hot path: the teammate bank's update and
+prediction of every filter on the usual tick (every teammate heard once, none new).
+
+Why compiled: a robot runs one 8-state EKF per teammate every tick. In Python, even with
+per-filter terms on floats and the matrix products batched in numpy (TeammateBank's
+reference path), a filter costs ~15 us, so at 32 robots (31 filters) the bank alone took
+~0.5 ms of a 0.65 ms Brain.step, and 32 such processes on 2 cores missed the real-time
+budget (docs/BENCHMARKS.md). Here one filter is ~1-2 us of straight-line float arithmetic.
+
+Same equations as TeammateBank's reference path (`_update_predict` with `_gain` and
+`_joseph_predict`, i.e. `ekf_update` then `ekf_predict`, Eqs 52-71): Joseph-form update
+x+ = x + K y, P+ = (I - K H) P (I - K H)' + K R K', then the prediction at the posterior
+x' = x+ + f(x+, tau_j) dt, P' = F P+ F' + Q with F = I + df/dX dt. Only the rounding differs
+(loop order; S^-1 by Cholesky instead of LU): tests/test_kernels.py holds the two paths
+together to 1e-10, and both to filterpy.
+
+HUNT_JIT=0 in the environment selects the reference path (numpy) everywhere; so does a
+machine where numba cannot be imported. `available()` says which one runs. The kernels are
+compiled on first use and cached on disk (numba's cache: __pycache__ beside this file, or
+NUMBA_CACHE_DIR), so later processes load them in milliseconds.
+"""
+
+from __future__ import annotations
+
+import os
+
+ENV_JIT = "HUNT_JIT"
+_OFF = ("0", "false", "no", "off")
+
+_state: dict = {}  # "bank_update_predict" once built; "reason" why not
+
+
+def _load():
+    """Import numba and define the kernels, once (the world, router and recorder import this
+    module through agent.protocol and never pay for numba)."""
+    if "ok" in _state:
+        return _state["ok"]
+    if os.environ.get(ENV_JIT, "1").strip().lower() in _OFF:
+        _state.update(ok=False, reason=f"{ENV_JIT}={os.environ[ENV_JIT]}")
+        return False
+    try:
+        from agent import _kernels_jit
+    except ImportError as exc:  # the reference path runs
+        _state.update(ok=False, reason=f"numba cannot be imported: {exc}")
+        return False
+    _state.update(ok=True, reason="", bank_update_predict=_kernels_jit.bank_update_predict)
+    return True
+
+
+def available() -> bool:
+    """True when the compiled kernels run (numba importable and HUNT_JIT not 0); imports
+    numba on the first call."""
+    return _load()
+
+
+def why_not() -> str:
+    """Why the kernels do not run ('' when they do)."""
+    _load()
+    return _state["reason"]
+
+
+def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out) -> bool:
+    """The compiled teammate-bank step (agent._kernels_jit); only call when available()."""
+    return _state["bank_update_predict"](x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out)
+
+
+def warm() -> float:
+    """Compile (or load from numba's cache) every kernel now, so that no tick pays for it:
+    the first compile takes seconds, far past a lockstep deadline. Returns the seconds it
+    took (0 without the kernels)."""
+    if not _load():
+        return 0.0
+    import time
+
+    import numpy as np
+
+    t0 = time.perf_counter()
+    x = np.array([[3.0, 0.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    P = np.eye(8)[None].copy()
+    z = np.array([[1.0, 1.0, 0.0, 0.0, 0.0]])
+    bank_update_predict(x, P, z, np.zeros((1, 2)), 0.0, 0.0, np.array([-40.0, -20.0, 0.1, 1.0, 0.1, 0.1, 0.1]),
+                        np.array([1.0, 0.5, 0.1]), 0.05, np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)))
+    return time.perf_counter() - t0

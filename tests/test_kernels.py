@@ -1,0 +1,153 @@
+"""The compiled teammate-bank kernel (agent.kernels) against the numpy reference path.
+
+Both paths implement Eqs 52-71 (Joseph-form update, then the prediction at the posterior);
+they differ only in rounding. test_estimate.py runs the filterpy comparisons on both paths;
+here: the kernel step by step on random filters, a whole hunt, the failure path, and the
+switch (HUNT_JIT=0).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from agent import kernels, model
+from agent.estimate import TeammateBank, _teammate_z_list
+from agent.params import EstimatorParams, RobotParams, RunParams, Scenario, SensorParams
+from tools.metrics import summarize
+from tools.sim import run
+
+S, RP, EP, DT = SensorParams(), RobotParams(), EstimatorParams(), 0.05
+STEP_TOL = 1e-11  # one step, relative to max(1, |value|) per array
+RUN_TOL = 1e-9  # a 120 s hunt's metrics, relative: rounding differences must not grow
+
+pytestmark = pytest.mark.skipif(
+    not kernels.available() and os.environ.get("CI") != "true",
+    reason=f"compiled kernels off: {kernels.why_not()}",
+)
+
+
+def test_the_kernels_run_in_ci():
+    assert kernels.available(), kernels.why_not()
+    assert kernels.warm() >= 0.0
+
+
+def random_bank(rng, M: int, compiled: bool) -> TeammateBank:
+    bank = TeammateBank(RP, S, EP, DT)
+    bank.compiled = compiled
+    bank.ids = list(range(1, M + 1))
+    pos = rng.uniform(2.0, 15.0, M) * np.exp(1j * rng.uniform(-np.pi, np.pi, M))
+    bank.x = np.column_stack([
+        pos.real, rng.normal(0, 0.3, M), pos.imag, rng.normal(0, 0.3, M),
+        rng.uniform(-np.pi, np.pi, M), rng.normal(0, 0.2, M), rng.uniform(0, 1.2, M), rng.uniform(-0.5, 0.5, M),
+    ])  # fmt: skip
+    A = rng.normal(0, 0.1, (M, 8, 8))
+    bank.P = A @ A.swapaxes(1, 2) + 1e-3 * np.eye(8)
+    bank.tau = np.zeros((M, 2))
+    bank.last_heard = np.zeros(M)
+    return bank
+
+
+def measurements(rng, bank):
+    zs, taus = [], []
+    for row in bank.x:
+        R = float(np.hypot(row[0], row[2])) * (1 + 0.05 * rng.normal())
+        psi = float(np.arctan2(row[2], row[0]) + 0.05 * rng.normal())
+        rss = S.p0 + S.alpha * np.log(R)
+        zs.append(_teammate_z_list(rss, psi, row[4] + 0.05 * rng.normal(), row[6] + 0.02 * rng.normal(), row[7]))
+        taus.append((float(rng.normal(0, 0.3)), float(rng.normal(0, 0.4))))
+    return zs, taus
+
+
+def assert_close(a, b, tol):
+    a, b = np.asarray(a), np.asarray(b)
+    scale = max(1.0, float(np.max(np.abs(b))))
+    assert float(np.max(np.abs(a - b))) <= tol * scale
+
+
+@pytest.mark.parametrize("M", [1, 3, 7, 31])
+def test_one_step_of_the_kernel_equals_the_reference_path(M):
+    rng = np.random.default_rng(100 + M)
+    for _ in range(20):
+        ref, jit = random_bank(rng, M, False), random_bank(np.random.default_rng(0), M, True)
+        jit.x, jit.P = ref.x.copy(), ref.P.copy()
+        zs, taus = measurements(rng, ref)
+        acc = (float(rng.normal(0, 0.2)), float(rng.normal(0, 0.2)))
+        ref._update_predict(zs, taus, acc, None)
+        jit._update_predict(zs, taus, acc, None)
+        assert_close(jit.x, ref.x, STEP_TOL)
+        assert_close(jit.P, ref.P, STEP_TOL)
+        np.testing.assert_array_equal(jit.tau, ref.tau)
+        # the covariance stays exactly symmetric on the compiled path
+        np.testing.assert_array_equal(jit.P, jit.P.swapaxes(1, 2))
+
+
+def test_a_covariance_the_kernel_cannot_factor_falls_back_to_the_reference_path():
+    """A teammate estimated at range 0 (S is NaN): the kernel declines and the reference
+    path runs, so the result is exactly what it was before the kernels existed (here NaN
+    for that filter, which the Brain then counts as a non-finite command)."""
+    out = []
+    for compiled in (False, True):
+        bank = random_bank(np.random.default_rng(5), 2, compiled)
+        bank.x[1, 0] = bank.x[1, 2] = 0.0
+        zs, taus = measurements(np.random.default_rng(6), random_bank(np.random.default_rng(4), 2, False))
+        with np.errstate(all="ignore"):
+            try:
+                bank._update_predict(zs, taus, (0.0, 0.0), None)
+                out.append((bank.x.copy(), bank.P.copy()))
+            except (ArithmeticError, ValueError) as exc:
+                out.append(type(exc))
+    if isinstance(out[0], type):
+        assert out[1] is out[0]
+    else:
+        np.testing.assert_array_equal(out[1][0], out[0][0])
+        np.testing.assert_array_equal(out[1][1], out[0][1])
+        assert not np.isfinite(out[0][0]).all()
+
+
+def test_a_hunt_on_the_compiled_path_equals_the_reference_path(monkeypatch):
+    sc = Scenario(run=RunParams(duration_s=120.0, seed=4))
+    fast = summarize(run(sc))
+    orig_init = TeammateBank.__init__
+
+    def init_reference(self, *a, **k):
+        orig_init(self, *a, **k)
+        self.compiled = False
+
+    monkeypatch.setattr(TeammateBank, "__init__", init_reference)
+    slow = summarize(run(sc))
+    for key in ("encirclement_error", "max_angular_gap_ratio"):
+        assert fast[key] == pytest.approx(slow[key], rel=RUN_TOL)
+    for key in ("robot_robot_position_m", "robot_target_position_m", "escape_force_n"):
+        assert fast["rmse"][key] == pytest.approx(slow["rmse"][key], rel=RUN_TOL)
+    np.testing.assert_allclose(
+        fast["distance_to_target_m"]["per_robot_mean"], slow["distance_to_target_m"]["per_robot_mean"], rtol=RUN_TOL
+    )
+
+
+def test_hunt_jit_0_selects_the_reference_path_and_says_why():
+    code = ("import json; from agent import kernels; "
+            "print(json.dumps([kernels.available(), kernels.why_not(), kernels.warm()]))")
+    env = {**os.environ, kernels.ENV_JIT: "0"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60, check=True)
+    ok, why, took = json.loads(out.stdout)
+    assert ok is False and "HUNT_JIT=0" in why and took == 0.0
+
+
+def test_the_world_side_never_imports_numba():
+    """world, protocol and the recorder import agent.estimate (Reception) but must not pay
+    for numba's start-up."""
+    code = "import sys, world.node, tools.recorder, agent.protocol; print('numba' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.strip() == "False"
+
+
+def test_jacobian_constants_match_the_model():
+    """The kernel writes F's non-constant entries at model._JACOBIAN_ENTRIES; guard the
+    layout it hard-codes."""
+    assert model._JACOBIAN_ENTRIES == ((1, 4), (1, 6), (1, 7), (3, 4), (3, 6), (3, 7), (5, 6), (5, 7), (6, 6), (6, 7))
