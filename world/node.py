@@ -461,13 +461,17 @@ class WorldNode:
                             P.key_robot(run, rid, "sense"), congestion_control=block
                         )
                 senses = w.sense()
+                now_ns = time.time_ns()
+                self.seq += 1
+                # encode every sense first, then publish them back to back: zenoh batches
+                # puts that follow each other, and robot N's sense does not wait for N - 1
+                # encodings (at 32 robots that was ~2 ms on the control loop of the last)
+                out = [(sense_pubs[rid], P.encode(senses[rid], self.seq, now_ns)) for rid in live]
                 self._open_tick(k, live)  # before the first sense leaves
                 sent_at = time.monotonic()
                 self._sent_at = sent_at
-                now_ns = time.time_ns()
-                self.seq += 1
-                for rid in live:
-                    sense_pubs[rid].put(P.encode(senses[rid], self.seq, now_ns))
+                for pub, data in out:
+                    pub.put(data)
                 if k % clock_every == 0 or events or due:  # sense carries k and t every tick
                     pub_clock.put(P.encode(P.Clock(k, w.t, "running", tuple(live)), self.seq, now_ns))
                 if pending_truth is not None:  # tick k-1's truth, while the robots think
