@@ -20,6 +20,7 @@ Tests that currently fail on a known library gap are at the end of the file so t
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import re
@@ -32,6 +33,7 @@ import pytest
 import zenoh
 
 from agent import protocol as P
+from agent.params import RunParams, Scenario
 from tests.runtime_helpers import (
     OVERSIZE_BYTES,
     ClockWatch,
@@ -60,6 +62,8 @@ FULL_RUN_TIMEOUT_S = 120.0  # s wall, for the full 120 s hunt (measured ~15 s he
 JOIN_TIMEOUT_S = 20.0  # s wall, from starting agents until their tokens are visible
 EXIT_TIMEOUT_S = 15.0  # s wall, a process that should be ending
 LEAVE_TOL_S = 0.5  # s simulated, from the SIGKILL of an agent to its leave event
+BUILD_PEAK_FACTOR = 3.0  # Collector.build's peak memory: the arrays (twice while they grow, once cropped) ...
+SPOOL_CHUNK_MARGIN_B = 3 * (1 << 22)  # ... plus a few spool chunks and one decoded message
 JOIN_NEWCOMER_AT_S = 5.0  # s simulated, start the 4th agent once the clock passes this
 REALTIME_PACE_TOL = 0.02  # fraction: a realtime run may end at most this much early (last tick)
 KILL_AT_S = 15.0  # s simulated, SIGKILL an agent once the clock passes this
@@ -529,3 +533,84 @@ def test_the_launcher_spools_what_it_keeps_to_disk_in_order_and_counts_a_full_di
         for data in payloads[:10]:
             spool.append(data)
         assert (len(spool), spool.lost) == (0, 10)
+
+
+def _synthetic_messages(K: int, late_id: int = 5, late_from: int = 50):
+    """Truth and Estimate messages of a K-tick run: robots 0-3 throughout, robot `late_id`
+    from tick `late_from` (a join), numbers that differ per field."""
+    truths, ests = [], []
+    for k in range(K):
+        ids = (0, 1, 2, 3) + ((late_id,) if k >= late_from else ())
+        truths.append(P.Truth(
+            k=k, t_s=k * DT_S, robots=ids,
+            states=tuple(tuple(float(k + r + 0.125 * c) for c in range(8)) for r in ids),
+            u=tuple((float(k), float(r)) for r in ids), tau=tuple((0.5 * k, -0.5 * r) for r in ids),
+            target=(float(k), 1.0, -float(k), 2.0), force=(0.25, float(k)),
+            events=(((k * DT_S, late_id, "join"),) if k == late_from else ()),
+        ))  # fmt: skip
+        for r in ids:
+            mates = tuple(j for j in ids if j != r)
+            ests.append(P.Estimate(
+                robot=r, k=k, teammates=mates, rel_pos=tuple((float(j - r), float(k)) for j in mates),
+                target=(float(r), float(k), 0.0, 1.0), force=(float(r), 0.5),
+            ))  # fmt: skip
+    return truths, ests
+
+
+def _assert_same_log(a, b):
+    for name in ("t", "robots", "target", "u", "tau", "force", "est_rel", "est_target", "est_force"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.membership == b.membership
+
+
+def test_the_runlog_builder_is_order_free_and_a_repeat_replaces_the_earlier_message():
+    import random
+
+    from tools.launcher import RunLogBuilder
+
+    sc = Scenario(run=RunParams(duration_s=5.0))
+    truths, ests = _synthetic_messages(sc.run.steps + 1)
+    ref = runlog_from_messages(sc, "lockstep", {m.k: m for m in truths}, {(e.k, e.robot): e for e in ests})
+    assert ref.robots.shape == (101, 6, 8) and np.isnan(ref.robots[:50, 5]).all() and not np.isnan(ref.robots[50:, 5]).any()
+    assert ref.membership == [{"t_s": 50 * DT_S, "robot": 5, "event": "join"}]
+    rng = random.Random(7)
+    msgs = [("t", m) for m in truths] + [("e", e) for e in ests]
+    rng.shuffle(msgs)
+    # stale copies first: different numbers, an extra robot row, that the real ones must replace
+    stale = [("t", dataclasses.replace(truths[60], robots=(0, 1), states=((9.0,) * 8,) * 2, u=((9.0, 9.0),) * 2,
+                                        tau=((9.0, 9.0),) * 2)),
+             ("e", dataclasses.replace(ests[300], teammates=(0,), rel_pos=((9.0, 9.0),)))]
+    b = RunLogBuilder(sc, "lockstep")
+    for kind, m in stale + msgs:
+        (b.add_truth if kind == "t" else b.add_estimate)(m)
+    _assert_same_log(b.build(), ref)
+    assert b.ticks == set(range(101))
+
+
+def test_the_launcher_builds_its_summary_without_holding_every_message():
+    """hunt up used to decode every kept payload at once for the summary (808 MB after 30
+    minutes at 8 robots); Collector.build decodes one at a time into the arrays."""
+    import tracemalloc
+
+    sc = Scenario(run=RunParams(duration_s=150.0, robots=4))
+    truths, ests = _synthetic_messages(sc.run.steps + 1)
+    c = Collector()
+    for m in truths:
+        c.raw_truth.append(P.encode(m))
+    for e in ests:
+        c.raw_estimates.append(P.encode(e))
+    c.raw_estimates.append(b"\xc1 not msgpack")
+    tracemalloc.start()
+    try:
+        built = c.build(sc, "lockstep")
+        log = built.build()
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    arrays = sum(getattr(log, n).nbytes for n in ("robots", "target", "u", "tau", "force", "est_rel", "est_target", "est_force"))
+    ref = runlog_from_messages(sc, "lockstep", {m.k: m for m in truths}, {(e.k, e.robot): e for e in ests})
+    _assert_same_log(log, ref)
+    assert c.rejected == 1
+    print(f"\n[collector] {len(truths)} truth + {len(ests)} estimates: peak {peak / 1e6:.1f} MB, arrays {arrays / 1e6:.1f} MB")
+    assert peak < BUILD_PEAK_FACTOR * arrays + SPOOL_CHUNK_MARGIN_B, (peak, arrays)
+    c.close()

@@ -157,20 +157,39 @@ class Spool:
         return self.count
 
     def read(self) -> list[bytes]:
-        with self.lock:
-            self.file.seek(0)
-            blob = self.file.read(self.end)
-            self.file.seek(self.end)
-        out, pos, n = [], 0, len(blob)
+        return list(self.records())
+
+    CHUNK = 1 << 22  # bytes read from the file at a time by records()
+
+    def records(self):
+        """The kept byte strings in order, read from the file CHUNK bytes at a time (memory
+        stays at one chunk, or one record if larger, however long the run)."""
         size = self._LEN.size
-        while pos + size <= n:
-            (length,) = self._LEN.unpack_from(blob, pos)
-            pos += size
-            if pos + length > n:  # a write cut short by a full disk
-                break
-            out.append(blob[pos : pos + length])
-            pos += length
-        return out
+        with self.lock:
+            end = self.end  # records appended from now on are not part of this pass
+        pos, buf, buf_at = 0, b"", 0  # buf holds the file's bytes [buf_at, buf_at + len(buf))
+        while pos + size <= end:
+            if pos + size > buf_at + len(buf):
+                buf, buf_at = self._read_at(pos, max(self.CHUNK, size), end), pos
+                if len(buf) < size:
+                    return
+            (length,) = self._LEN.unpack_from(buf, pos - buf_at)
+            stop = pos + size + length
+            if stop > end:  # (cannot happen: append keeps only whole records)
+                return
+            if stop > buf_at + len(buf):
+                buf, buf_at = self._read_at(pos, max(self.CHUNK, size + length), end), pos
+                if len(buf) < size + length:
+                    return
+            yield buf[pos - buf_at + size : stop - buf_at]
+            pos = stop
+
+    def _read_at(self, offset: int, n: int, end: int) -> bytes:
+        with self.lock:
+            self.file.seek(offset)
+            data = self.file.read(min(n, end - offset))
+            self.file.seek(self.end)
+        return data
 
     def close(self) -> None:
         self.file.close()
@@ -264,60 +283,130 @@ class Collector:
         if msg.state == "done":
             self.done.set()
 
-    def build(self, sc: Scenario, clock: str) -> RunLog:
-        truth, estimates = self.decoded()
-        return runlog_from_messages(sc, clock, truth, estimates)
+    def build(self, sc: Scenario, clock: str) -> RunLogBuilder:
+        """Decode the kept payloads one at a time into a RunLogBuilder (the launcher's path:
+        its memory is the arrays, not every message as Python objects; 30 minutes at 8
+        robots took 808 MB the other way). Malformed payloads are counted in self.rejected."""
+        builder = RunLogBuilder(sc, clock)
+        rejected = 0
+        for spool, kind, add in ((self.raw_truth, P.Truth, builder.add_truth),
+                                 (self.raw_estimates, P.Estimate, builder.add_estimate)):
+            for data in spool.records():
+                try:
+                    msg, _, _ = P.decode(data, kind)
+                except P.ProtocolError:
+                    rejected += 1
+                    continue
+                add(msg)
+        self.rejected = rejected
+        return builder
+
+
+class RunLogBuilder:
+    """A RunLog filled message by message (Truth, Estimate), in any order; a repeated tick
+    (or (tick, robot) for an estimate) replaces the earlier one, as a dict by key would.
+    Arrays grow when a higher robot id appears. Row layout as tools.sim builds it."""
+
+    def __init__(self, sc: Scenario, clock: str):
+        self.sc, self.clock = sc, clock
+        self.K = sc.run.steps + 1
+        self.N = 0
+        self.ticks: set[int] = set()  # ticks with a truth message
+        self.ids: set[int] = set()  # robots of any truth or estimate message
+        self.events: dict[int, tuple] = {}  # k -> that tick's membership events
+        self._beyond: dict[tuple[int, int], list] = {}  # (k, r) -> [(j, p)] with j past the arrays
+        self._arrays: dict[str, np.ndarray] = {}
+        self._alloc(0)
+
+    _SHAPES = {  # name -> (per-tick shape given N, axes that are robot indices)
+        "robots": (lambda N: (N, 8), (1,)),
+        "u": (lambda N: (N, 2), (1,)),
+        "tau": (lambda N: (N, 2), (1,)),
+        "target": (lambda N: (4,), ()),
+        "force": (lambda N: (2,), ()),
+        "est_rel": (lambda N: (N, N, 2), (1, 2)),
+        "est_target": (lambda N: (N, 4), (1,)),
+        "est_force": (lambda N: (N, 2), (1,)),
+    }
+
+    def _alloc(self, N: int) -> None:
+        old, self.N = self._arrays, N
+        self._arrays = {}
+        for name, (shape, axes) in self._SHAPES.items():
+            a = np.full((self.K, *shape(N)), np.nan)
+            if name in old:
+                b = old[name]
+                a[tuple(slice(0, b.shape[ax]) if ax in axes else slice(None) for ax in range(b.ndim))] = b
+            self._arrays[name] = a
+
+    def _fit(self, robot_ids) -> None:
+        top = max(robot_ids, default=-1) + 1
+        if top > self.N:
+            self._alloc(max(top, 2 * self.N))
+
+    def add_truth(self, m: P.Truth) -> None:
+        k = m.k
+        self.ids.update(m.robots)
+        if k >= self.K:
+            return
+        self._fit(m.robots)
+        a = self._arrays
+        for name in ("robots", "u", "tau"):
+            a[name][k] = np.nan
+        for n, r in enumerate(m.robots):
+            a["robots"][k, r] = m.states[n]
+            a["u"][k, r] = m.u[n]
+            a["tau"][k, r] = m.tau[n]
+        a["target"][k] = m.target
+        a["force"][k] = m.force
+        self.ticks.add(k)
+        self.events[k] = m.events
+
+    def add_estimate(self, e: P.Estimate) -> None:
+        k, r = e.k, e.robot
+        self.ids.add(r)
+        if k >= self.K:
+            return
+        self._fit((r,))
+        a = self._arrays
+        a["est_rel"][k, r] = np.nan
+        self._beyond.pop((k, r), None)
+        for j, p in zip(e.teammates, e.rel_pos):
+            if j < self.N:
+                a["est_rel"][k, r, j] = p
+            else:  # a teammate id no message has used as a robot id (yet): kept aside
+                self._beyond.setdefault((k, r), []).append((j, p))
+        a["est_target"][k, r] = e.target
+        a["est_force"][k, r] = e.force
+
+    def build(self) -> RunLog:
+        N = max(self.ids, default=-1) + 1  # the arrays may have grown past it
+        self._fit(self.ids)
+        for (k, r), rows in self._beyond.items():
+            for j, p in rows:
+                if j < N:
+                    self._arrays["est_rel"][k, r, j] = p
+        a = {name: arr[(slice(None),) + tuple(slice(0, N) for _ in axes)]
+             for name, arr in self._arrays.items() for axes in (self._SHAPES[name][1],)}
+        membership = [{"t_s": t_s, "robot": r, "event": kind}
+                      for k in sorted(self.events) for t_s, r, kind in self.events[k]]
+        return RunLog(
+            t=np.arange(self.K) * self.sc.run.dt_s,
+            membership=membership,
+            **{name: np.ascontiguousarray(v) for name, v in a.items()},
+            **RunLog.facts(self.sc, self.clock),
+        )
 
 
 def runlog_from_messages(sc: Scenario, clock: str, truth: dict, estimates: dict) -> RunLog:
-    """The RunLog of a distributed run from its Truth and Estimate messages (also the MCAP
-    reader's path). Row layout as tools.sim builds it."""
-    K = sc.run.steps + 1
-    ids = {r for m in truth.values() for r in m.robots} | {r for (_, r) in estimates}
-    N = (max(ids) + 1) if ids else 0
-    nan = np.nan
-    robots = np.full((K, N, 8), nan)
-    target = np.full((K, 4), nan)
-    u = np.full((K, N, 2), nan)
-    tau = np.full((K, N, 2), nan)
-    force = np.full((K, 2), nan)
-    est_rel = np.full((K, N, N, 2), nan)
-    est_target = np.full((K, N, 4), nan)
-    est_force = np.full((K, N, 2), nan)
-    membership = []
+    """The RunLog of a distributed run from its Truth messages (by k) and Estimate messages
+    (by (k, robot)); also the MCAP reader's path. Row layout as tools.sim builds it."""
+    builder = RunLogBuilder(sc, clock)
     for k in sorted(truth):
-        if k >= K:
-            continue
-        m = truth[k]
-        for n, r in enumerate(m.robots):
-            robots[k, r] = m.states[n]
-            u[k, r] = m.u[n]
-            tau[k, r] = m.tau[n]
-        target[k] = m.target
-        force[k] = m.force
-        for t_s, r, kind in m.events:
-            membership.append({"t_s": t_s, "robot": r, "event": kind})
-    for (k, r), e in estimates.items():
-        if k >= K:
-            continue
-        for j, p in zip(e.teammates, e.rel_pos):
-            if j < N:
-                est_rel[k, r, j] = p
-        est_target[k, r] = e.target
-        est_force[k, r] = e.force
-    return RunLog(
-        t=np.arange(K) * sc.run.dt_s,
-        robots=robots,
-        target=target,
-        u=u,
-        tau=tau,
-        force=force,
-        est_rel=est_rel,
-        est_target=est_target,
-        est_force=est_force,
-        membership=membership,
-        **RunLog.facts(sc, clock),
-    )
+        builder.add_truth(truth[k])
+    for e in estimates.values():
+        builder.add_estimate(e)
+    return builder.build()
 
 
 class Schedule:
@@ -513,16 +602,16 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
         status = 0 if world.returncode == 0 and not failed else 1
         for name, rc in failed:
             print(f"hunt: error: {name} exited with status {rc}", file=sys.stderr)
-        truth, estimates = collector.decoded()
+        built = collector.build(sc, args.clock)
         if collector.lost:
             print(f"hunt: warning: {collector.lost} truth/estimate messages could not be kept "
                   f"(temporary directory full?); the summary misses them", file=sys.stderr)
-        missing = [k for k in range(sc.run.steps + 1) if k not in truth]
+        missing = [k for k in range(sc.run.steps + 1) if k not in built.ticks]
         if world.returncode == 0 and missing:
             print(f"hunt: error: {len(missing)} ticks of truth never arrived (first: {missing[0]})",
                   file=sys.stderr)
             status = 1
-        log = runlog_from_messages(sc, args.clock, truth, estimates) if truth else None
+        log = built.build() if built.ticks else None
         collector.close()
         # wall_s: the world's tick loop (what real-time factor means); startup_s: the rest
         tick_wall = collector.world_wall_s if collector.world_wall_s is not None else wall
