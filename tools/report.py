@@ -2,8 +2,8 @@
 
 `load_run` rebuilds the Truth, Estimate and Stats messages from the JSON raw channels (each
 validated by protocol.decode, null -> NaN where the protocol allows NaN), the scenario from
-the "huntswarm" metadata, and the RunLog with tools.launcher.runlog_from_messages, the
-function `hunt up` uses: `hunt report` then prints through the same code as `hunt sim` and
+the "huntswarm" metadata, and the RunLog with tools.launcher.RunLogBuilder (one message at a
+time into the arrays), the builder `hunt up` uses: `hunt report` then prints through the same code as `hunt sim` and
 `hunt up` (tools.cli._finish), so a run and its recording give the same numbers. What only
 the process knew (start-up time) is absent; wall_s is the world's tick-loop time from its
 final Stats, as `hunt up` reports it.
@@ -19,7 +19,7 @@ from pathlib import Path
 from agent import protocol as P
 from agent.params import Scenario
 from tools import mcap_io as M
-from tools.launcher import runlog_from_messages
+from tools.launcher import RunLogBuilder
 from tools.runlog import RunLog
 
 
@@ -50,8 +50,9 @@ def load_run(path: str) -> RunData:
         sc = rec.scenario()
         run = rec.run
         topics = sorted({t for t, s in rec.channels() if _wanted(run, t, s)})
-        truth: dict[int, P.Truth] = {}
-        estimates: dict[tuple[int, int], P.Estimate] = {}
+        clock = rec.clock
+        # one message at a time into the arrays: a long recording is not held as objects
+        builder = RunLogBuilder(sc, clock)
         stats: P.Stats | None = None
         span_ns: list[int] = []  # [first, last] log_time of a truth message
         for m in rec.messages(topics) if topics else ():
@@ -60,17 +61,16 @@ def load_run(path: str) -> RunData:
             except P.ProtocolError as exc:
                 raise M.RecordingError(f"{path}: a message on {m.topic} is not a valid {m.schema}: {exc}") from None
             if isinstance(msg, P.Truth):
-                truth[msg.k] = msg
+                builder.add_truth(msg)
                 span_ns[:] = [span_ns[0] if span_ns else m.log_time, m.log_time]
             elif isinstance(msg, P.Estimate):
                 if P.robot_from_key(m.topic) == msg.robot:
-                    estimates[(msg.k, msg.robot)] = msg
+                    builder.add_estimate(msg)
             elif isinstance(msg, P.Stats):
                 stats = msg
-        clock = rec.clock
-    if not truth:
+    if not builder.ticks:
         raise M.RecordingError(f"{path} holds no truth messages of run '{run}' (nothing to report)")
-    log = runlog_from_messages(sc, clock, truth, estimates)
+    log = builder.build()
     if stats is not None:
         messages = {"rejected": stats.rejected, "late": stats.late,
                     "latency_ms": {"p50": stats.latency_p50_ms, "p99": stats.latency_p99_ms}}
@@ -82,8 +82,8 @@ def load_run(path: str) -> RunData:
         wall_s = (span_ns[1] - span_ns[0]) / 1e9
     steps = sc.run.steps
     return RunData(scenario=sc, clock=clock, log=log, wall_s=wall_s,
-                   extra={"messages": messages, "recording": str(path)}, ticks=len(truth),
-                   truncated_run=max(truth) < steps)
+                   extra={"messages": messages, "recording": str(path)}, ticks=len(builder.ticks),
+                   truncated_run=max(builder.ticks) < steps)
 
 
 def warn_partial(data: RunData, path: str, prog: str = "hunt") -> None:
