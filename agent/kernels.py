@@ -60,8 +60,20 @@ def why_not() -> str:
 
 
 def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out) -> bool:
-    """The compiled teammate-bank step (agent._kernels_jit); only call when available()."""
-    return _state["bank_update_predict"](x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out)
+    """The compiled teammate-bank step (agent._kernels_jit). False: the caller runs the
+    reference path (an innovation covariance the kernel cannot factor, or kernels that are
+    off; a kernel numba fails to compile turns them off for the process, see why_not)."""
+    if not _load():
+        return False
+    try:
+        return _state["bank_update_predict"](x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out)
+    except Exception as exc:
+        from numba.core.errors import NumbaError
+
+        if not isinstance(exc, NumbaError):
+            raise
+        _state.update(ok=False, reason=f"the kernel failed to compile: {type(exc).__name__}: {str(exc)[:300]}")
+        return False
 
 
 def warm() -> float:
@@ -80,4 +92,4 @@ def warm() -> float:
     z = np.array([[1.0, 1.0, 0.0, 0.0, 0.0]])
     bank_update_predict(x, P, z, np.zeros((1, 2)), 0.0, 0.0, np.array([-40.0, -20.0, 0.1, 1.0, 0.1, 0.1, 0.1]),
                         np.array([1.0, 0.5, 0.1]), 0.05, np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)))
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0 if _state["ok"] else 0.0

@@ -155,6 +155,8 @@ class AgentNode:
         took = kernels.warm()
         if took > 1.0:
             log(self.robot, f"compiled the estimator kernels in {took:.1f} s (cached for later runs)")
+        if not kernels.available():
+            log(self.robot, f"estimator kernels off, using the numpy path: {kernels.why_not()}")
         reply = self.join(session)
         if reply is None:
             if self.stop.is_set():

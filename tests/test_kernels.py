@@ -151,3 +151,24 @@ def test_jacobian_constants_match_the_model():
     """The kernel writes F's non-constant entries at model._JACOBIAN_ENTRIES; guard the
     layout it hard-codes."""
     assert model._JACOBIAN_ENTRIES == ((1, 4), (1, 6), (1, 7), (3, 4), (3, 6), (3, 7), (5, 6), (5, 7), (6, 6), (6, 7))
+
+
+def test_a_kernel_numba_cannot_compile_turns_the_kernels_off_and_the_bank_still_runs(monkeypatch):
+    from numba.core.errors import TypingError
+
+    def broken(*args):
+        raise TypingError("stand-in for a compile failure")
+
+    monkeypatch.setitem(kernels._state, "bank_update_predict", broken)
+    monkeypatch.setitem(kernels._state, "ok", True)
+    monkeypatch.setitem(kernels._state, "reason", "")
+    rng = np.random.default_rng(11)
+    jit, ref = random_bank(rng, 4, True), random_bank(np.random.default_rng(0), 4, False)
+    ref.x, ref.P = jit.x.copy(), jit.P.copy()
+    zs, taus = measurements(rng, ref)
+    jit._update_predict(zs, taus, (0.1, -0.1), None)
+    ref._update_predict(zs, taus, (0.1, -0.1), None)
+    np.testing.assert_array_equal(jit.x, ref.x)  # the reference path ran
+    np.testing.assert_array_equal(jit.P, ref.P)
+    assert not kernels.available() and "failed to compile" in kernels.why_not()
+    assert kernels.warm() == 0.0
