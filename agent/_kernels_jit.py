@@ -46,6 +46,17 @@ def _chol_inv5(S, out):  # pragma: no cover - compiled
     return True
 
 @_jit
+def _matmul(A, B, out):  # pragma: no cover - compiled
+    """out = A @ B for small matrices (plain loops, k innermost)."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            t = 0.0
+            for k in range(A.shape[1]):
+                t += A[i, k] * B[k, j]
+            out[i, j] = t
+
+
+@_jit
 def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out):  # pragma: no cover
     """Update every filter m with z[m] and predict it to the next tick with tau[m].
 
@@ -120,12 +131,7 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
                 S[i, j] = S[j, i] = 0.5 * (S[i, j] + S[j, i])
         if not _chol_inv5(S, Si):
             return False
-        for i in range(8):
-            for j in range(5):
-                t = 0.0
-                for k in range(5):
-                    t += PHt[i, k] * Si[k, j]
-                K[i, j] = t
+        _matmul(PHt, Si, K)
         for i in range(8):
             t = x[n, i]
             for k in range(5):
@@ -138,12 +144,7 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
                 for k in range(5):
                     t -= K[i, k] * H[k, j]
                 A[i, j] = t
-        for i in range(8):
-            for j in range(8):
-                t = 0.0
-                for k in range(8):
-                    t += A[i, k] * P[n, k, j]
-                T[i, j] = t
+        _matmul(A, P[n], T)
         for i in range(8):
             for j in range(i, 8):
                 t = 0.0
@@ -204,12 +205,7 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
         x_out[n, 6] = xp[6] + dt * v_dot
         x_out[n, 7] = xp[7] + dt * tau1
         # P' = F Pu F' + Q
-        for i in range(8):
-            for j in range(8):
-                t = 0.0
-                for k in range(8):
-                    t += F[i, k] * Pu[k, j]
-                T[i, j] = t
+        _matmul(F, Pu, T)
         for i in range(8):
             for j in range(i, 8):
                 t = Q[i, j]

@@ -14,6 +14,12 @@ x' = x+ + f(x+, tau_j) dt, P' = F P+ F' + Q with F = I + df/dX dt. Only the roun
 (loop order; S^-1 by Cholesky instead of LU): tests/test_kernels.py holds the two paths
 together to 1e-10, and both to filterpy.
 
+The kernel spells out the formulas of model._coefficients_cs, model._rates_a,
+model._jacobian_a and estimate._teammate_terms instead of compiling and calling them: numba
+can compile them, but its on-disk cache only notices changes to the file of the function it
+caches, so an edit of agent/model.py would leave a stale kernel. The copies are held to the
+originals by the step-by-step equality tests (any drift fails them at 1e-11).
+
 HUNT_JIT=0 in the environment selects the reference path (numpy) everywhere; so does a
 machine where numba cannot be imported. `available()` says which one runs. The kernels are
 compiled on first use and cached on disk (numba's cache: __pycache__ beside this file, or
