@@ -3,9 +3,9 @@ prediction of every filter on the usual tick (every teammate heard once, none ne
 
 Why compiled: a robot runs one 8-state EKF per teammate every tick. In Python, even with
 per-filter terms on floats and the matrix products batched in numpy (TeammateBank's
-reference path), a filter costs ~15 us, so at 32 robots (31 filters) the bank alone took
-~0.5 ms of a 0.65 ms Brain.step, and 32 such processes on 2 cores missed the real-time
-budget (docs/BENCHMARKS.md). Here one filter is ~1-2 us of straight-line float arithmetic.
+reference path), a filter costs ~7 us (hot caches) to ~15 us (cold), so at 32 robots (31
+filters) the bank was ~75 % of Brain.step (docs/BENCHMARKS.md). Here one filter is ~1-2 us
+of straight-line float arithmetic.
 
 Same equations as TeammateBank's reference path (`_update_predict` with `_gain` and
 `_joseph_predict`, i.e. `ekf_update` then `ekf_predict`, Eqs 52-71): Joseph-form update

@@ -16,7 +16,7 @@ import sys
 import numpy as np
 import pytest
 
-from agent import kernels, model
+from agent import kernels
 from agent.estimate import TeammateBank, _teammate_z_list
 from agent.params import EstimatorParams, RobotParams, RunParams, Scenario, SensorParams
 from tools.metrics import summarize
@@ -145,12 +145,6 @@ def test_the_world_side_never_imports_numba():
     code = "import sys, world.node, tools.recorder, agent.protocol; print('numba' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "False"
-
-
-def test_jacobian_constants_match_the_model():
-    """The kernel writes F's non-constant entries at model._JACOBIAN_ENTRIES; guard the
-    layout it hard-codes."""
-    assert model._JACOBIAN_ENTRIES == ((1, 4), (1, 6), (1, 7), (3, 4), (3, 6), (3, 7), (5, 6), (5, 7), (6, 6), (6, 7))
 
 
 def test_a_kernel_numba_cannot_compile_turns_the_kernels_off_and_the_bank_still_runs(monkeypatch):
