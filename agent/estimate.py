@@ -522,7 +522,7 @@ class TeammateBank:
 
         With the compiled kernels (agent.kernels) the teammate filters run there and the
         target's update on its own (the same math); an innovation covariance the kernel
-        cannot factor sends the tick to this reference path, which raises as it always did."""
+        cannot factor sends the tick to this reference path, which behaves as it always did."""
         if self.compiled:
             M = len(zs)
             tau = np.array(taus, dtype=float)

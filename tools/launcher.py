@@ -386,8 +386,10 @@ class RunLogBuilder:
             for j, p in rows:
                 if j < N:
                     self._arrays["est_rel"][k, r, j] = p
-        a = {name: arr[(slice(None),) + tuple(slice(0, N) for _ in axes)]
-             for name, arr in self._arrays.items() for axes in (self._SHAPES[name][1],)}
+        a = {}  # each array cropped to N along its robot axes
+        for name, arr in self._arrays.items():
+            robot_axes = self._SHAPES[name][1]
+            a[name] = arr[(slice(None),) + (slice(0, N),) * len(robot_axes)]
         membership = [{"t_s": t_s, "robot": r, "event": kind}
                       for k in sorted(self.events) for t_s, r, kind in self.events[k]]
         return RunLog(

@@ -3,8 +3,9 @@
 `load_run` rebuilds the Truth, Estimate and Stats messages from the JSON raw channels (each
 validated by protocol.decode, null -> NaN where the protocol allows NaN), the scenario from
 the "huntswarm" metadata, and the RunLog with tools.launcher.RunLogBuilder (one message at a
-time into the arrays), the builder `hunt up` uses: `hunt report` then prints through the same code as `hunt sim` and
-`hunt up` (tools.cli._finish), so a run and its recording give the same numbers. What only
+time into the arrays), the builder `hunt up` uses: `hunt report` then prints through the
+same code as `hunt sim` and `hunt up` (tools.cli._finish), so a run and its recording give
+the same numbers. What only
 the process knew (start-up time) is absent; wall_s is the world's tick-loop time from its
 final Stats, as `hunt up` reports it.
 """
