@@ -2,8 +2,9 @@
 #
 #   With a registry and internet:  docker build -t huntswarm:latest .
 #   Without (no registry, no PyPI in the build):  docker/build-offline.sh
-#     (imports a debootstrapped Debian bookworm + python3 as python:3.11-slim if that tag is
-#     missing, and puts the host's wheels into build/wheels/, which this file then uses).
+#     (imports a debootstrapped Debian bookworm + python3 as huntswarm-base:bookworm if that tag
+#     is missing, puts the host's wheels into build/wheels/, which this file then uses, and
+#     builds with --build-arg BASE_IMAGE=huntswarm-base:bookworm).
 #
 # Works with both bases: the official image's python is /usr/local/bin/python3, Debian's is
 # /usr/bin/python3; both are `python3` on PATH and both have venv (Debian's python3 refuses pip
@@ -40,6 +41,7 @@ COPY --from=build /opt/venv /opt/venv
 COPY --from=build /opt/numba-cache /opt/numba-cache
 COPY docker/entrypoint.sh docker/probe.py /opt/hunt-docker/
 RUN set -eu; \
+    command -v setpriv >/dev/null || { echo "the base image has no setpriv (util-linux)" >&2; exit 1; }; \
     chmod 0755 /opt/hunt-docker/entrypoint.sh; \
     (getent group hunt >/dev/null || groupadd --gid 1000 hunt); \
     (getent passwd hunt >/dev/null || useradd --uid 1000 --gid 1000 --create-home --shell /bin/sh hunt); \

@@ -2,17 +2,20 @@
 # Build the huntswarm image on a machine without an image registry (and, in the build, without
 # PyPI). Works from a clean checkout; every step is skipped when its result already exists.
 #
-#   1. Base image: if the tag the Dockerfile's BASE_IMAGE names (python:3.11-slim) is not present
-#      locally, debootstrap a minimal Debian bookworm root file system with python3 + venv and
-#      `docker import` it under that tag. The Debian mirror is read from this machine's apt
-#      sources at run time. Installs debootstrap with apt-get if it is missing.
+#   1. Base image: if huntswarm-base:bookworm (a project tag, so the official python image of
+#      the user's machine is never shadowed) is not present locally, debootstrap a minimal Debian
+#      bookworm root file system with python3 + venv and `docker import` it under that tag. The
+#      Debian mirror is read from this machine's apt sources at run time. Installs debootstrap
+#      with apt-get if it is missing.
 #   2. Wheels: the host's pip builds/downloads the project's dependencies (plus the build
 #      backend) into build/wheels/ (inside the build context, gitignored). The Dockerfile then
 #      installs with `pip install --no-index --find-links build/wheels`.
-#   3. docker build -t "$HUNT_IMAGE" .
+#   3. docker build --build-arg BASE_IMAGE=huntswarm-base:bookworm -t "$HUNT_IMAGE" .
+#      (the Dockerfile's own default base is the official python:3.11-slim)
 #
 # Usage: docker/build-offline.sh            (from anywhere inside the checkout)
-# Env:   HUNT_IMAGE (default huntswarm:latest), PYTHON (host python 3.11 with pip; default python3),
+# Env:   HUNT_IMAGE (default huntswarm:latest), HUNT_BASE_IMAGE (default huntswarm-base:bookworm;
+#        an existing image such as python:3.11-slim is used as it is), PYTHON (host python 3.11 with pip; default python3),
 #        HUNT_REBUILD_BASE=1 to re-import the base image, HUNT_REBUILD_WHEELS=1 to refetch wheels.
 set -eu
 
@@ -21,8 +24,7 @@ cd "$ROOT"
 IMAGE=${HUNT_IMAGE:-huntswarm:latest}
 PYTHON=${PYTHON:-python3}
 WHEELS=build/wheels
-BASE=$(sed -n 's/^ARG BASE_IMAGE=\(.*\)$/\1/p' Dockerfile | head -n 1)
-[ -n "$BASE" ] || { echo "build-offline: no 'ARG BASE_IMAGE=' line in Dockerfile" >&2; exit 2; }
+BASE=${HUNT_BASE_IMAGE:-huntswarm-base:bookworm}
 SUITE=bookworm  # Debian 12: python3 is 3.11
 t0=$(date +%s)
 say() { echo "build-offline: [$(( $(date +%s) - t0 )) s] $*" >&2; }
@@ -53,6 +55,11 @@ apt_mirror() {
 if [ "${HUNT_REBUILD_BASE:-0}" != 1 ] && docker image inspect "$BASE" >/dev/null 2>&1; then
     say "base image $BASE present; not importing"
 else
+    case "$BASE" in
+        huntswarm-base:*) ;;
+        *) echo "build-offline: base image $BASE is not present (only huntswarm-base:* tags are made here)" >&2
+           exit 1 ;;
+    esac
     MIRROR=$(apt_mirror)
     [ -n "$MIRROR" ] || { echo "build-offline: no $SUITE mirror in this machine's apt sources" >&2; exit 1; }
     if ! command -v debootstrap >/dev/null 2>&1; then
@@ -94,6 +101,6 @@ else
 fi
 
 # ------------------------------------------------------------------ 3. the image
-say "docker build -t $IMAGE ."
-docker build -q -t "$IMAGE" . >/dev/null
+say "docker build --build-arg BASE_IMAGE=$BASE -t $IMAGE ."
+docker build -q --build-arg BASE_IMAGE="$BASE" -t "$IMAGE" . >/dev/null
 say "built $IMAGE"
