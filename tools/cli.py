@@ -467,7 +467,7 @@ def _finish(args: argparse.Namespace, scenario, log, wall_s: float, extra: dict 
 
         try:
             Path(args.plots).mkdir(parents=True, exist_ok=True)
-            write_figures(log, args.plots)
+            wrote_files(PROG, args.plots, write_figures(log, args.plots))
         except OSError as e:
             print(
                 f"{PROG}: error: cannot write figures to {args.plots}: {e.strerror}",
@@ -480,6 +480,12 @@ def _finish(args: argparse.Namespace, scenario, log, wall_s: float, extra: dict 
     else:
         print(format_summary(summary))
     return status
+
+
+def wrote_files(prog: str, out_dir, paths) -> None:
+    """One stderr line naming the folder and every file written into it."""
+    names = ", ".join(Path(p).name for p in paths)
+    print(f"{prog}: wrote {len(paths)} files to {out_dir}: {names}", file=sys.stderr)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -586,8 +592,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     except OSError as e:
         print(f"{PROG}: error: cannot write figures to {args.out}: {e.strerror}", file=sys.stderr)
         return 1
-    for p in paths:
-        print(p)
+    wrote_files(f"{PROG} plot", args.out, paths)
     return 0
 
 

@@ -15,12 +15,19 @@ state), so several runs can be plotted from one process.
 | steering_body_angle.png  | Fig 18  | Phi and theta in degrees                                |
 
 Time series are drawn at most MAX_PLOT_POINTS samples per line (uniform stride, last sample
-kept); the metrics use every sample. Labels are 1-based ("robot 1" is slot 0).
+kept); the metrics use every sample. Robots are labelled by their ids, as the command line, the
+logs, the JSON summary and membership_events number them ("robot 0" is slot 0).
+
+Legends sit outside the axes (right of each panel, or one figure legend for many robots), so
+they never cover data. An error panel whose first seconds (the estimators' start-up transient)
+would squash the steady error into a thin band gets y-limits from the CLIP_PERCENTILES of its
+samples after CLIP_FROM_S, and its title says so.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import matplotlib
@@ -54,7 +61,12 @@ MAX_PLOT_POINTS = 4000  # samples per drawn line
 MAX_GIF_FRAMES = 300
 SNAPSHOT_EVERY_S = 20.0  # s, triangles on the trajectory plot
 MAX_SNAPSHOTS = 13  # widen the snapshot spacing (multiples of 20 s) beyond this many
-LEGEND_INSIDE_MAX = 8  # more entries than this -> one figure legend outside, right
+LEGEND_PER_PANEL_MAX = 8  # more entries than this -> one figure legend (right) for all panels
+LEGEND_ROOM_IN = 1.6  # in, extra figure width for per-panel legends right of the axes
+CLIP_FROM_S = 5.0  # s, error panels: y-limits from the samples after this (start-up transient)
+CLIP_PERCENTILES = (1.0, 99.0)  # of those samples
+CLIP_PAD = 0.25  # share of the percentile span added above and below
+CLIP_WHEN = 1.5  # clip only when the full data span exceeds the clipped span this many times
 PAIRS_DRAWN_MAX = 15  # more robot pairs than this -> min/max envelope instead of lines
 DPI = 110
 TARGET_STYLE = {"color": "black"}
@@ -69,7 +81,7 @@ FIGURE_NAMES = (
     "steering_body_angle.png",
 )
 
-__all__ = ["FIGURE_NAMES", "animate", "write_figures"]
+__all__ = ["FIGURE_NAMES", "animate", "figures", "write_figures"]
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -83,13 +95,8 @@ def _new_figure(nrows: int = 1, ncols: int = 1, *, figsize=(8.0, 6.0), sharex=Tr
 
 
 def _width(base_in: float, n_entries: int) -> float:
-    """Figure width: room for the outside legend when there are many entries."""
-    return base_in if n_entries <= LEGEND_INSIDE_MAX else base_in + 2.5
-
-
-def _save(fig: Figure, path: Path) -> Path:
-    fig.savefig(path, dpi=DPI)
-    return path
+    """Figure width with room for the legends right of the axes."""
+    return base_in + (LEGEND_ROOM_IN if n_entries <= LEGEND_PER_PANEL_MAX else 2.5)
 
 
 def _display_index(k: int, max_points: int = MAX_PLOT_POINTS) -> np.ndarray:
@@ -117,17 +124,24 @@ def _present_slots(log: RunLog) -> list[int]:
 
 
 def _label(i: int) -> str:
-    return f"robot {i + 1}"
+    """A robot's name in every figure: its id, as the CLI, logs and JSON number robots."""
+    return f"robot {i}"
+
+
+def _panel_legend(ax) -> None:
+    """The legend of one panel, right of its axes (never over the data)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0,
+                  fontsize="small")
 
 
 def _legends(fig: Figure, axes, n_entries: int) -> None:
-    """Per-panel legends for few entries, one outside figure legend for many."""
+    """Per-panel legends right of the axes for few entries, one figure legend for many."""
     if n_entries == 0:
         return
-    if n_entries <= LEGEND_INSIDE_MAX:
+    if n_entries <= LEGEND_PER_PANEL_MAX:
         for ax in np.ravel(axes):
-            if ax.get_legend_handles_labels()[0]:
-                ax.legend(loc="upper right", fontsize="small")
+            _panel_legend(ax)
         return
     seen: dict[str, object] = {}
     for ax in np.ravel(axes):
@@ -142,6 +156,37 @@ def _note(ax, text: str) -> None:
     """Centred message in an empty panel (single robot, no estimate, ...)."""
     ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=14,
             color="0.4")
+
+
+def _clip_transient(ax, t: np.ndarray, *series: np.ndarray) -> str:
+    """y-limits of an error panel without its start-up transient.
+
+    t: (K',) s; each series (K',), as drawn. When the full span of the finite samples exceeds
+    CLIP_WHEN times the CLIP_PERCENTILES span (padded by CLIP_PAD) of the samples at
+    t >= t[0] + CLIP_FROM_S, sets those limits and returns the note for the title; else
+    leaves the axis alone and returns "".
+    """
+    if t.size == 0 or not series:
+        return ""
+    values = np.concatenate([np.asarray(s, dtype=float).ravel() for s in series])
+    times = np.tile(np.asarray(t, dtype=float), len(series))
+    finite = np.isfinite(values)
+    late = finite & (times >= t[0] + CLIP_FROM_S)
+    if not late.any():
+        return ""
+    lo, hi = (float(v) for v in np.percentile(values[late], CLIP_PERCENTILES))
+    pad = CLIP_PAD * (hi - lo) if hi > lo else max(abs(hi), 1e-9)
+    lo, hi = lo - pad, hi + pad
+    full = values[finite]
+    if float(full.max() - full.min()) <= CLIP_WHEN * (hi - lo):
+        return ""
+    ax.set_ylim(lo, hi)
+    p0, p1 = CLIP_PERCENTILES
+    return f"y clipped to the {p0:g}-{p1:g} % range of t >= {CLIP_FROM_S:g} s"
+
+
+def _clipped_title(ax, title: str, note: str) -> None:
+    ax.set_title(f"{title}\n({note})" if note else title)
 
 
 def _per_robot_series(ax, t, values, slots, colors) -> None:
@@ -210,7 +255,7 @@ def _pair_envelope(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # ----------------------------------------------------------------------------- figures
 
 
-def _fig_trajectories(log: RunLog, path: Path) -> Path:
+def _fig_trajectories(log: RunLog) -> Figure:
     n = log.n_slots
     colors = _robot_colors(n)
     slots = _present_slots(log)
@@ -246,10 +291,10 @@ def _fig_trajectories(log: RunLog, path: Path) -> Path:
                  f"robots (triangles) and target (star) every {every:g} s and at t = {end} s",
                  fontsize="medium")
     _legends(fig, axes, len(slots) + 2)
-    return _save(fig, path)
+    return fig
 
 
-def _fig_distances(log: RunLog, path: Path) -> Path:
+def _fig_distances(log: RunLog) -> Figure:
     n = log.n_slots
     colors = _robot_colors(n)
     slots = _present_slots(log)
@@ -272,7 +317,7 @@ def _fig_distances(log: RunLog, path: Path) -> Path:
         for a, i in enumerate(slots):
             for j in slots[a + 1 :]:
                 r_ij = np.hypot(xy[:, j, 0] - xy[:, i, 0], xy[:, j, 1] - xy[:, i, 1])
-                ax_r.plot(t, r_ij, color=pair_colors[c], lw=1.0, label=f"robots {i + 1}-{j + 1}")
+                ax_r.plot(t, r_ij, color=pair_colors[c], lw=1.0, label=f"robots {i}-{j}")
                 c += 1
     else:
         lo, hi = _pair_envelope(xy)
@@ -283,64 +328,67 @@ def _fig_distances(log: RunLog, path: Path) -> Path:
     ax_r.set_ylabel("robot-robot distance (m)")
     ax_r.set_xlabel("time (s)")
     ax_r.set_title("(b) Distances between robots")
-    if len(slots) <= LEGEND_INSIDE_MAX:
+    if len(slots) <= LEGEND_PER_PANEL_MAX:
         _legends(fig, axes, 1)
-    else:  # robots outside on the right, pair/limit entries inside (b)
+    else:  # robots in the figure legend, pair/limit entries beside (b)
         _legends(fig, [ax_t], len(slots) + 1)
-        ax_r.legend(loc="upper right", fontsize="small")
-    return _save(fig, path)
+        _panel_legend(ax_r)
+    return fig
 
 
-def _fig_estimation_errors(log: RunLog, path: Path) -> Path:
-    fig, axes = _new_figure(2, 2, figsize=(10.0, 6.5))
+def _fig_estimation_errors(log: RunLog) -> Figure:
+    fig, axes = _new_figure(2, 2, figsize=(11.0, 6.5))  # legends beside (a), (c)
     slots = _present_slots(log)
     idx = _display_index(log.t.size)
     t = log.t[idx]
     (ax_rr, ax_rr_err), (ax_rt, ax_rt_err) = axes
+    note_rr = note_rt = ""
     if len(slots) < 2:
         _note(ax_rr, "single robot")
         _note(ax_rr_err, "single robot")
         ax_rr.set_title("(a) Relative position x between two robots")
-        ax_rr_err.set_title("(b) Its estimation error")
     else:
         i, j = slots[0], slots[1]
         true_x = log.robots[idx, j, X] - log.robots[idx, i, X]
         est_x = log.est_rel[idx, i, j, 0]
-        ax_rr.plot(t, true_x, color="C0", lw=1.2, label=f"true x_{j + 1} - x_{i + 1}")
-        ax_rr.plot(t, est_x, color="C1", lw=1.0, ls="--", label=f"robot {i + 1}'s estimate")
-        ax_rr_err.plot(t, est_x - true_x, color="C3", lw=0.8, label="estimate - true")
-        ax_rr.set_title(f"(a) Relative position x of robot {j + 1} seen by robot {i + 1}")
-        ax_rr_err.set_title("(b) Its estimation error")
+        ax_rr.plot(t, true_x, color="C0", lw=1.2, label=f"true x_{j} - x_{i}")
+        ax_rr.plot(t, est_x, color="C1", lw=1.0, ls="--", label=f"robot {i}'s estimate")
+        ax_rr_err.plot(t, est_x - true_x, color="C3", lw=0.8)
+        note_rr = _clip_transient(ax_rr_err, t, est_x - true_x)
+        ax_rr.set_title(f"(a) Relative position x of robot {j} seen by robot {i}")
         if not np.isfinite(est_x).any():
             _note(ax_rr_err, "no estimate")
+    _clipped_title(ax_rr_err, "(b) Its estimation error", note_rr)
     ax_rr.set_ylabel("x (m)")
-    ax_rr_err.set_ylabel("error (m)")
+    ax_rr_err.set_ylabel("estimate - true (m)")
 
     if not slots:
         _note(ax_rt, "no robot")
         _note(ax_rt_err, "no robot")
+        ax_rt.set_title("(c) Relative position x of the target seen by a robot")
     else:
         i = slots[0]
         true_x = log.target[idx, XT] - log.robots[idx, i, X]
         est_x = log.est_target[idx, i, 0]
-        ax_rt.plot(t, true_x, color="C0", lw=1.2, label=f"true x_t - x_{i + 1}")
-        ax_rt.plot(t, est_x, color="C1", lw=1.0, ls="--", label=f"robot {i + 1}'s estimate")
-        ax_rt_err.plot(t, est_x - true_x, color="C3", lw=0.8, label="estimate - true")
+        ax_rt.plot(t, true_x, color="C0", lw=1.2, label=f"true x_t - x_{i}")
+        ax_rt.plot(t, est_x, color="C1", lw=1.0, ls="--", label=f"robot {i}'s estimate")
+        ax_rt_err.plot(t, est_x - true_x, color="C3", lw=0.8)
+        note_rt = _clip_transient(ax_rt_err, t, est_x - true_x)
+        ax_rt.set_title(f"(c) Relative position x of the target seen by robot {i}")
         if not np.isfinite(est_x).any():
             _note(ax_rt_err, "no estimate")
-    ax_rt.set_title("(c) Relative position x of the target seen by a robot")
-    ax_rt_err.set_title("(d) Its estimation error")
+    _clipped_title(ax_rt_err, "(d) Its estimation error", note_rt)
     ax_rt.set_ylabel("x (m)")
-    ax_rt_err.set_ylabel("error (m)")
+    ax_rt_err.set_ylabel("estimate - true (m)")
     for ax in axes[1]:
         ax.set_xlabel("time (s)")
     fig.suptitle("Relative positions and their estimation errors (Figs 12, 14)")
     _legends(fig, axes, 1)
-    return _save(fig, path)
+    return fig
 
 
-def _fig_escape_force(log: RunLog, path: Path) -> Path:
-    fig, axes = _new_figure(2, 1)
+def _fig_escape_force(log: RunLog) -> Figure:
+    fig, axes = _new_figure(2, 1, figsize=(8.0 + LEGEND_ROOM_IN, 6.0))
     ax_f, ax_e = axes[0, 0], axes[1, 0]
     slots = _present_slots(log)
     idx = _display_index(log.t.size)
@@ -349,28 +397,33 @@ def _fig_escape_force(log: RunLog, path: Path) -> Path:
     ax_f.plot(t, np.hypot(force[:, 0], force[:, 1]), color="0.5", lw=1.0, label="|F_t|")
     ax_f.plot(t, force[:, 0], color="C0", lw=1.2, label="F_t,x true")
     ax_f.plot(t, force[:, 1], color="C1", lw=1.2, label="F_t,y true")
+    note_f = note_e = ""
     if slots:
         i = slots[0]
         est = log.est_force[idx, i]
-        ax_f.plot(t, est[:, 0], color="C0", lw=0.9, ls="--", label=f"F_t,x robot {i + 1}'s est.")
-        ax_f.plot(t, est[:, 1], color="C1", lw=0.9, ls="--", label=f"F_t,y robot {i + 1}'s est.")
-        ax_e.plot(t, est[:, 0] - force[:, 0], color="C0", lw=0.8, label="x error")
-        ax_e.plot(t, est[:, 1] - force[:, 1], color="C1", lw=0.8, label="y error")
-        ax_e.set_title(f"(b) Estimation error of robot {i + 1} (estimate - true)")
+        ax_f.plot(t, est[:, 0], color="C0", lw=0.9, ls="--", label=f"F_t,x robot {i}'s est.")
+        ax_f.plot(t, est[:, 1], color="C1", lw=0.9, ls="--", label=f"F_t,y robot {i}'s est.")
+        note_f = _clip_transient(ax_f, t, np.hypot(force[:, 0], force[:, 1]), force[:, 0],
+                                 force[:, 1], est[:, 0], est[:, 1])
+        err = est - force
+        ax_e.plot(t, err[:, 0], color="C0", lw=0.8, label="x error")
+        ax_e.plot(t, err[:, 1], color="C1", lw=0.8, label="y error")
+        note_e = _clip_transient(ax_e, t, err[:, 0], err[:, 1])
+        _clipped_title(ax_e, f"(b) Estimation error of robot {i} (estimate - true)", note_e)
         if not np.isfinite(est).any():
             _note(ax_e, "no estimate")
     else:
         _note(ax_e, "no robot")
         ax_e.set_title("(b) Estimation error")
-    ax_f.set_title("(a) Escape force of the target")
+    _clipped_title(ax_f, "(a) Escape force of the target", note_f)
     ax_f.set_ylabel("force (N)")
     ax_e.set_ylabel("error (N)")
     ax_e.set_xlabel("time (s)")
     _legends(fig, axes, 1)
-    return _save(fig, path)
+    return fig
 
 
-def _fig_speeds(log: RunLog, path: Path) -> Path:
+def _fig_speeds(log: RunLog) -> Figure:
     colors = _robot_colors(log.n_slots)
     slots = _present_slots(log)
     fig, axes = _new_figure(2, 1, figsize=(_width(8.0, len(slots) + 1), 6.0))
@@ -386,15 +439,15 @@ def _fig_speeds(log: RunLog, path: Path) -> Path:
     ax_t.set_title("(b) Speed of the target")
     ax_t.set_ylabel("speed (m/s)")
     ax_t.set_xlabel("time (s)")
-    if len(slots) <= LEGEND_INSIDE_MAX:
+    if len(slots) <= LEGEND_PER_PANEL_MAX:
         _legends(fig, axes, len(slots))
     else:
         _legends(fig, [ax_r], len(slots))
-        ax_t.legend(loc="upper right", fontsize="small")
-    return _save(fig, path)
+        _panel_legend(ax_t)
+    return fig
 
 
-def _fig_torques(log: RunLog, path: Path) -> Path:
+def _fig_torques(log: RunLog) -> Figure:
     colors = _robot_colors(log.n_slots)
     slots = _present_slots(log)
     fig, axes = _new_figure(2, 1, figsize=(_width(8.0, len(slots) + 1), 6.0))
@@ -413,10 +466,10 @@ def _fig_torques(log: RunLog, path: Path) -> Path:
         ax.set_ylabel(ylabel)
     axes[1, 0].set_xlabel("time (s)")
     _legends(fig, axes, len(slots) + 1)
-    return _save(fig, path)
+    return fig
 
 
-def _fig_steering_body_angle(log: RunLog, path: Path) -> Path:
+def _fig_steering_body_angle(log: RunLog) -> Figure:
     colors = _robot_colors(log.n_slots)
     slots = _present_slots(log)
     fig, axes = _new_figure(2, 1, figsize=(_width(8.0, len(slots) + 1), 6.0))
@@ -430,7 +483,7 @@ def _fig_steering_body_angle(log: RunLog, path: Path) -> Path:
     axes[1, 0].set_ylabel("theta (deg)")
     axes[1, 0].set_xlabel("time (s)")
     _legends(fig, axes, len(slots))
-    return _save(fig, path)
+    return fig
 
 
 _FIGURES = (
@@ -444,12 +497,24 @@ _FIGURES = (
 )
 
 
+def figures(log: RunLog) -> Iterator[tuple[str, Figure]]:
+    """(file name, Figure) of each of FIGURE_NAMES, one at a time, not yet drawn or saved."""
+    for draw, name in zip(_FIGURES, FIGURE_NAMES):
+        with np.errstate(invalid="ignore"):
+            fig = draw(log)
+        yield name, fig
+
+
 def write_figures(log: RunLog, out_dir) -> list[Path]:
     """Write the seven PNGs of FIGURE_NAMES into out_dir (created); returns their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    with np.errstate(invalid="ignore"):
-        return [draw(log, out / name) for draw, name in zip(_FIGURES, FIGURE_NAMES)]
+    paths = []
+    for name, fig in figures(log):
+        with np.errstate(invalid="ignore"):
+            fig.savefig(out / name, dpi=DPI)
+        paths.append(out / name)
+    return paths
 
 
 # ----------------------------------------------------------------------------- animation
@@ -478,9 +543,11 @@ def animate(log: RunLog, path_gif, fps: int = 10, stride: int | None = None,
     slots = _present_slots(log)
     present = present_mask(log.robots)
 
-    fig = Figure(figsize=(5.5, 5.5))  # fixed layout: constrained layout per frame is slow
+    legend = len(slots) + 1 <= LEGEND_PER_PANEL_MAX
+    # fixed layout (constrained layout per frame is slow); the legend right of the axes
+    fig = Figure(figsize=(7.0 if legend else 5.5, 5.5))
     FigureCanvasAgg(fig)
-    fig.subplots_adjust(left=0.13, right=0.97, bottom=0.1, top=0.93)
+    fig.subplots_adjust(left=0.13, right=0.76 if legend else 0.97, bottom=0.1, top=0.93)
     ax = fig.add_subplot()
     x0, x1, y0, y1 = _extent(log)
     length = _glyph_length(log)
@@ -500,8 +567,9 @@ def animate(log: RunLog, path_gif, fps: int = 10, stride: int | None = None,
     star = ax.scatter([np.nan], [np.nan], marker="*", s=160, c="gold", edgecolors="black",
                       zorder=4, label="target")
     title = ax.set_title("")
-    if len(slots) + 1 <= LEGEND_INSIDE_MAX:
-        ax.legend(loc="upper right", fontsize="x-small")
+    if legend:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
+                  fontsize="x-small")
 
     writer = animation.PillowWriter(fps=fps)
     with writer.saving(fig, str(path), dpi=80):
