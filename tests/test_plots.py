@@ -264,3 +264,36 @@ def test_sim_plots_lists_every_file_it_wrote(tmp_path, capsys):
     assert files == sorted(plots.FIGURE_NAMES)
     (line,) = [ln for ln in err.splitlines() if str(out) in ln]
     assert all(name in line for name in files), line
+
+
+def test_gif_legend_covers_no_data(tmp_path, monkeypatch):
+    """Every GIF frame, as drawn: the legend box overlaps no trail, car or star."""
+    from contextlib import contextmanager
+
+    checked = []
+
+    class Frames:  # stands in for PillowWriter: draws and checks each frame instead of saving
+        def __init__(self, fps):
+            pass
+
+        @contextmanager
+        def saving(self, fig, path, dpi):
+            self.fig = fig
+            yield self
+
+        def grab_frame(self):
+            self.fig.canvas.draw()
+            (ax,) = self.fig.axes
+            box = ax.get_legend().get_window_extent(self.fig.canvas.get_renderer())
+            covered = Bbox.intersection(box, ax.bbox)
+            if covered is not None and covered.width > 0 and covered.height > 0:
+                assert not _data_artists_hitting(ax, covered)
+            assert self.fig.bbox.x0 <= box.x0 and box.x1 <= self.fig.bbox.x1
+            checked.append(box)
+
+    log = circling_log(4)  # robot 0 starts in the top right corner, crosses the view
+    log.robots[:, 0, 0] = np.linspace(30.0, -20.0, K)
+    log.robots[:, 0, 2] = np.linspace(25.0, -25.0, K)
+    monkeypatch.setattr(plots.animation, "PillowWriter", Frames)
+    plots.animate(log, tmp_path / "run.gif", max_frames=6)
+    assert len(checked) == 6
