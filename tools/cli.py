@@ -443,10 +443,16 @@ def _finish(args: argparse.Namespace, scenario, log, wall_s: float, extra: dict 
     """Summary, --trajectory, --plots and printing, shared by `sim` and `up`."""
     from tools.metrics import summarize
 
+    steps = len(log.t) - 1
+    # a run cut short (`hunt report` of an incomplete file, a world that died): the steps,
+    # duration and window it holds, not the scenario's
+    cut_short = 0 <= steps < scenario.run.steps
+    if cut_short:
+        log = window_held(log)
     summary = dict(summarize(log))
-    duration_s = scenario.run.duration_s
+    duration_s = float(log.t[-1]) if cut_short else scenario.run.duration_s
     summary["duration_s"] = duration_s
-    summary["steps"] = len(log.t) - 1
+    summary["steps"] = steps
     summary.update(extra or {})
     summary["wall_s"] = wall_s
     summary["realtime_factor"] = duration_s / wall_s if wall_s > 0 else math.inf
@@ -480,6 +486,17 @@ def _finish(args: argparse.Namespace, scenario, log, wall_s: float, extra: dict 
     else:
         print(format_summary(summary))
     return status
+
+
+def window_held(log):
+    """`log` with its window cut at its last tick when that falls inside the window: the
+    window metrics of a run cut short then name the window they cover. Unchanged otherwise
+    (a window after the last tick stays: its metrics are None)."""
+    from dataclasses import replace
+
+    t_end = float(log.t[-1])
+    w0, w1 = log.window_s
+    return replace(log, window_s=(w0, t_end)) if w0 <= t_end < w1 else log
 
 
 def wrote_files(prog: str, out_dir, paths) -> None:

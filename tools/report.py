@@ -8,6 +8,10 @@ same code as `hunt sim` and `hunt up` (tools.cli._finish), so a run and its reco
 the same numbers. What only
 the process knew (start-up time) is absent; wall_s is the world's tick-loop time from its
 final Stats, as `hunt up` reports it.
+
+A file that holds only ticks 0..k of its run (recovered after a killed recorder, or the world
+died) gives the RunLog of those ticks: `hunt report` then prints the steps, duration and
+window the file holds (tools.cli._finish) and `warn_partial` says so in one line.
 """
 
 from __future__ import annotations
@@ -71,7 +75,10 @@ def load_run(path: str) -> RunData:
                 stats = msg
     if not builder.ticks:
         raise M.RecordingError(f"{path} holds no truth messages of run '{run}' (nothing to report)")
-    log = builder.build()
+    steps = sc.run.steps
+    truncated_run = max(builder.ticks) < steps
+    # a run cut short holds ticks 0..last only: its log (steps, duration, metrics) is that
+    log = builder.build().first(max(builder.ticks) + 1)
     if stats is not None:
         messages = {"rejected": stats.rejected, "late": stats.late,
                     "latency_ms": {"p50": stats.latency_p50_ms, "p99": stats.latency_p99_ms}}
@@ -81,16 +88,29 @@ def load_run(path: str) -> RunData:
         wall_s = stats.wall_s
     else:  # no final Stats (the world was killed): the span of the truth messages received
         wall_s = (span_ns[1] - span_ns[0]) / 1e9
-    steps = sc.run.steps
     return RunData(scenario=sc, clock=clock, log=log, wall_s=wall_s,
                    extra={"messages": messages, "recording": str(path)}, ticks=len(builder.ticks),
-                   truncated_run=max(builder.ticks) < steps)
+                   truncated_run=truncated_run)
 
 
 def warn_partial(data: RunData, path: str, prog: str = "hunt") -> None:
-    if data.truncated_run or data.ticks < data.scenario.run.steps + 1:
-        print(f"{prog}: warning: {path} holds truth for {data.ticks} of {data.scenario.run.steps + 1} ticks "
-              "(the run did not finish while recording)", file=sys.stderr)
+    """One warning line for a file without every tick: what it holds and what is reported."""
+    run = data.scenario.run
+    if not data.truncated_run and data.ticks >= run.steps + 1:
+        return
+    text = f"{prog}: warning: {path} holds truth for {data.ticks} of {run.steps + 1} ticks"
+    if not data.truncated_run:
+        print(f"{text} (some ticks are missing)", file=sys.stderr)
+        return
+    t_end = float(data.log.t[-1])
+    (w0, w1) = run.window_s
+    text += (f" (the run did not finish while recording): steps, duration_s and the metrics are "
+             f"of the {t_end:g} s it holds")
+    if w0 <= t_end < w1:
+        text += f"; window_s cut to [{w0:g}, {t_end:g}] of run.window_s [{w0:g}, {w1:g}]"
+    elif t_end < w0:
+        text += f"; it ends before run.window_s [{w0:g}, {w1:g}], so no window metrics"
+    print(text, file=sys.stderr)
 
 
 def plot(path: str, out_dir: str, animate: bool = False) -> list[Path]:

@@ -19,7 +19,7 @@ Row k holds the state at t[k] and what the agents computed from the sense messag
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -58,6 +58,17 @@ class RunLog:
             "R_t": sc.control.R_t, "L": sc.robot.L, "tau1_max": sc.robot.tau1_max,
             "tau2_max": sc.robot.tau2_max, "k_t": sc.target.k_t, "c_t": sc.target.c_t,
         }
+
+    def first(self, K: int) -> "RunLog":
+        """The log of ticks 0..K-1 only (a run that ended early: its steps and duration are
+        what it held); the same log when it has no more than K ticks."""
+        if K >= len(self.t):
+            return self
+        per_tick = ("t", "robots", "target", "u", "tau", "force", "est_rel", "est_target", "est_force")
+        cut = {name: getattr(self, name)[:K] for name in per_tick}
+        t_end = float(self.t[K - 1]) if K > 0 else 0.0
+        membership = [e for e in self.membership if e["t_s"] <= t_end + 1e-9]
+        return replace(self, membership=membership, **cut)
 
     @property
     def n_slots(self) -> int:
