@@ -288,6 +288,10 @@ def build_parser() -> argparse.ArgumentParser:
     router.add_argument("--run", metavar="NAME", default="*",
                         help="with --dictionary: the run the ACL admits, keys hunt/NAME/** "
                         "(default: '*', every run)")
+    router.add_argument("--exit-after-run", action="store_true",
+                        help="end by itself when run --run is over: status 0 once the world's clock "
+                        "said done and every participant (world, recorder, robots) left, 1 if the "
+                        "world left before it was done (default: run until SIGTERM)")
     router.set_defaults(func=cmd_router)
 
     creds = sub.add_parser(
@@ -641,6 +645,8 @@ def cmd_router(args: argparse.Namespace) -> int:
         endpoint_address(args.listen)
     except ValueError as e:
         raise UsageError(str(e)) from None
+    if args.exit_after_run and (not args.run or any(c in args.run for c in "*$/?#")):
+        raise UsageError(f"--exit-after-run needs the --run NAME it watches, got {args.run!r}")
     if args.dictionary is not None:
         from tools.acl import AclError
         from tools.router import auth_settings
