@@ -26,7 +26,12 @@ RUN set -eu; \
     python3 -c 'import tomllib; print("\n".join(tomllib.load(open("/wheels/pyproject.toml", "rb"))["project"]["dependencies"]))' \
         >/wheels/requirements.txt; \
     /opt/venv/bin/pip install -q $(cat /wheels/pip-args) -r /wheels/requirements.txt
-COPY . /src
+# only what the package is made of: edits to docker/, tests/ or docs/ keep this layer and the
+# kernels' compile below
+COPY pyproject.toml README.md /src/
+COPY agent /src/agent
+COPY world /src/world
+COPY tools /src/tools
 RUN /opt/venv/bin/pip install -q $(cat /wheels/pip-args) --no-deps /src \
     && /opt/venv/bin/hunt --help >/dev/null
 # compile the estimator's kernels into numba's cache now (seconds each, else in every robot
@@ -39,7 +44,7 @@ RUN mkdir -p /opt/numba-cache \
 FROM ${BASE_IMAGE}
 COPY --from=build /opt/venv /opt/venv
 COPY --from=build /opt/numba-cache /opt/numba-cache
-COPY docker/entrypoint.sh docker/probe.py /opt/hunt-docker/
+COPY docker/entrypoint.sh docker/probe.py docker/init.py /opt/hunt-docker/
 RUN set -eu; \
     command -v setpriv >/dev/null || { echo "the base image has no setpriv (util-linux)" >&2; exit 1; }; \
     chmod 0755 /opt/hunt-docker/entrypoint.sh; \

@@ -1,44 +1,98 @@
 #!/bin/sh
 # Entrypoint of the compose services: runs `hunt "$@"` as a child, forwards SIGTERM/SIGINT to it
-# and waits until it has really ended (the recorder finishes its file on SIGTERM), then:
+# and waits until it has really ended (the recorder finishes its file on SIGTERM), then exits
+# with its status. Optional steps, each set by one variable:
 #
-#   HUNT_HOLD=1           after a clean exit (status 0) keep the container up, idle, until it is
-#                         stopped (then exit 0). Robots and the recorder end by themselves when
-#                         the run is done; holding them means the first container to exit is
-#                         the world, so `docker compose up --exit-code-from world` ends the stack
-#                         when the run ends and reports the world's status.
-#   HUNT_WAIT_GONE=KEY    after hunt exits, wait (at most HUNT_WAIT_GONE_S s, default 30) until
-#                         the liveliness token KEY vanished: the world waits for the recorder to
-#                         finish before its exit stops the stack.
+#   HUNT_AS_OWNER_OF=DIR  started as root: run hunt (and the probes below) as the owner (uid and
+#                         gid) of DIR, through `setpriv --reuid --regid --clear-groups`. The
+#                         recorder writes the host's runs/ folder as whoever owns it.
+#   HUNT_WAIT_TCP=H:P     before hunt: wait until H:P accepts TCP (the router), at most
+#                         HUNT_WAIT_S s (default 120); status 1 if it never does.
+#   HUNT_WAIT_ALIVE=KEY   before hunt: wait until the liveliness token KEY is visible through the
+#                         router (the world waits for the recorder's token: nothing is lost),
+#                         at most HUNT_WAIT_S s; status 1 if it never is.
+#   HUNT_READY=tcp:H:P | alive:KEY
+#                         once hunt runs and H:P accepts TCP / the token KEY is visible, touch
+#                         /tmp/ready (the health check is `test -f /tmp/ready`: no python, no
+#                         zenoh session per check). Removed at start: a restarted container (the
+#                         second `docker compose up`) is not ready before its process is.
 #
-# Without these variables it behaves like `hunt` itself, exit status included.
+# The ordering of the stack is done here, not by health checks: Docker 20.10 runs a health check
+# every `interval` for the container's whole life, and each check costs the engine ~45 ms of CPU
+# whatever its command (measured, docs: README "Docker"), so fast checks for a fast start-up
+# would cost a few % of a core for ever.
 set -u
 
+READY=/tmp/ready
+rm -f "$READY"
 child=
 stopping=0
 forward() { stopping=1; [ -n "$child" ] && kill -s "$1" "$child" 2>/dev/null; }
 trap 'forward TERM' TERM
 trap 'forward INT' INT
 
-hunt "$@" &
-child=$!
-# `wait` returns early (status > 128) when a trapped signal arrives: wait again until it is gone
-while :; do
-    wait "$child"
-    status=$?
-    kill -0 "$child" 2>/dev/null || break
-done
-child=
-
-if [ -n "${HUNT_WAIT_GONE:-}" ] && [ "$stopping" = 0 ]; then
-    python3 /opt/hunt-docker/probe.py wait-gone "$HUNT_WAIT_GONE" \
-        --connect "${HUNT_CONNECT:-tcp/router:7447}" --timeout-s "${HUNT_WAIT_GONE_S:-30}" \
-        || echo "entrypoint: $HUNT_WAIT_GONE still alive after ${HUNT_WAIT_GONE_S:-30} s" >&2
+as_user=
+if [ -n "${HUNT_AS_OWNER_OF:-}" ] && [ "$(id -u)" = 0 ]; then
+    owner=$(stat -c %u "$HUNT_AS_OWNER_OF") && group=$(stat -c %g "$HUNT_AS_OWNER_OF") || exit 1
+    as_user="setpriv --reuid=$owner --regid=$group --clear-groups --"
 fi
 
-if [ "${HUNT_HOLD:-0}" = 1 ] && [ "$status" = 0 ] && [ "$stopping" = 0 ]; then
-    echo "entrypoint: hunt $1 ended (status 0); holding until the stack stops" >&2
-    trap 'exit 0' TERM INT
-    while :; do sleep 3600 & wait $!; done
+# run "$@" as a child, in the background, and wait for it (signals interrupt `wait`, not a
+# foreground command); sets $status
+run_child() {
+    # shellcheck disable=SC2086
+    $as_user "$@" &
+    child=$!
+    while :; do
+        wait "$child"
+        status=$?
+        kill -0 "$child" 2>/dev/null || break
+    done
+    child=
+}
+
+tcp_open() {  # HOST:PORT accepts a connection (bash's /dev/tcp; python without bash)
+    if command -v bash >/dev/null 2>&1; then
+        bash -c "exec 3<>/dev/tcp/${1%:*}/${1##*:}" 2>/dev/null
+    else
+        python3 /opt/hunt-docker/probe.py tcp "$1"
+    fi
+}
+
+wait_tcp() {  # HOST:PORT [seconds]
+    t=0
+    while ! tcp_open "$1"; do
+        [ "$stopping" = 1 ] && return 1
+        t=$((t + 1))
+        [ "$t" -gt $(( ${2:-${HUNT_WAIT_S:-120}} * 10 )) ] && return 1
+        sleep 0.1
+    done
+}
+
+probe() { python3 /opt/hunt-docker/probe.py "$@" --connect "${HUNT_CONNECT:-tcp/router:7447}"; }
+
+if [ -n "${HUNT_WAIT_TCP:-}" ]; then
+    wait_tcp "$HUNT_WAIT_TCP" || {
+        [ "$stopping" = 1 ] && exit 143
+        echo "entrypoint: $HUNT_WAIT_TCP accepted no connection within ${HUNT_WAIT_S:-120} s" >&2; exit 1; }
 fi
+if [ -n "${HUNT_WAIT_ALIVE:-}" ]; then
+    run_child python3 /opt/hunt-docker/probe.py wait-alive "$HUNT_WAIT_ALIVE" \
+        --connect "${HUNT_CONNECT:-tcp/router:7447}" --timeout-s "${HUNT_WAIT_S:-120}"
+    [ "$stopping" = 1 ] && exit 143
+    [ "$status" = 0 ] || { echo "entrypoint: no $HUNT_WAIT_ALIVE within ${HUNT_WAIT_S:-120} s" >&2; exit 1; }
+fi
+
+if [ -n "${HUNT_READY:-}" ]; then
+    (
+        case "$HUNT_READY" in
+            tcp:*) wait_tcp "${HUNT_READY#tcp:}" 60 ;;
+            alive:*) $as_user python3 /opt/hunt-docker/probe.py wait-alive "${HUNT_READY#alive:}" \
+                         --connect "${HUNT_CONNECT:-tcp/router:7447}" --timeout-s 60 ;;
+            *) false ;;
+        esac && touch "$READY"
+    ) &
+fi
+
+run_child hunt "$@"
 exit "$status"

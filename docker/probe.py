@@ -1,14 +1,16 @@
-"""Health probes of the compose services (run inside the image: `python3 /opt/hunt-docker/probe.py`).
+"""Probes of the compose services' entrypoint (run inside the image: `python3 /opt/hunt-docker/probe.py`).
 
-  probe.py tcp HOST:PORT                      exit 0 if a TCP connection opens (the router)
-  probe.py alive KEY [--connect EP]           exit 0 if the liveliness token KEY is visible
-                                              through the router (the recorder: its token is
-                                              declared once its subscriptions are in place)
-  probe.py wait-gone KEY [--connect EP] [--timeout-s S]
-                                              wait until the token KEY vanished (exit 0) or S
-                                              seconds passed (exit 1)
+  probe.py tcp HOST:PORT                      exit 0 if a TCP connection opens (the router;
+                                              the entrypoint uses bash's /dev/tcp when it can)
+  probe.py wait-alive KEY [--connect EP] [--timeout-s S]
+                                              wait until the liveliness token KEY is visible
+                                              through the router (exit 0) or S seconds passed
+                                              (exit 1): the world waits for the recorder's token
+                                              (declared once it has subscribed), the recorder
+                                              for its own (then it is ready)
 
-Exit status 2 for a bad command line.
+One session for the whole wait, credentials from the environment (HUNT_ZENOH_USER,
+HUNT_ZENOH_PASSWORD_FILE). Exit status 2 for a bad command line.
 """
 
 from __future__ import annotations
@@ -39,32 +41,33 @@ def main(argv: list[str] | None = None) -> int:
     sub = p.add_subparsers(dest="what", required=True)
     t = sub.add_parser("tcp")
     t.add_argument("address", metavar="HOST:PORT")
-    for name in ("alive", "wait-gone"):
-        q = sub.add_parser(name)
-        q.add_argument("key")
-        q.add_argument("--connect", default=DEFAULT_CONNECT)
-        q.add_argument("--timeout-s", type=float, default=30.0)
+    q = sub.add_parser("wait-alive")
+    q.add_argument("key")
+    q.add_argument("--connect", default=DEFAULT_CONNECT)
+    q.add_argument("--timeout-s", type=float, default=30.0)
     args = p.parse_args(argv)
     if args.what == "tcp":
         return tcp(args.address)
 
-    import zenoh  # only for the token probes
+    import zenoh  # only for the token probe
 
     from agent.transport import open_session
 
+    t_end = time.monotonic() + args.timeout_s
+    while True:
+        try:
+            session = open_session("client", connect=[args.connect])
+            break
+        except zenoh.ZError as exc:  # no router (yet)
+            if time.monotonic() > t_end:
+                print(f"probe: cannot reach the router at {args.connect}: {exc}", file=sys.stderr)
+                return 1
+            time.sleep(0.5)
     try:
-        session = open_session("client", connect=[args.connect])
-    except zenoh.ZError as exc:  # no router
-        print(f"probe: cannot reach the router at {args.connect}: {exc}", file=sys.stderr)
-        return 1
-    try:
-        if args.what == "alive":
-            return 0 if token_visible(session, args.key) else 1
-        t_end = time.monotonic() + args.timeout_s
         while time.monotonic() < t_end:
-            if not token_visible(session, args.key):
+            if token_visible(session, args.key):
                 return 0
-            time.sleep(0.2)
+            time.sleep(0.1)
         return 1
     finally:
         session.close()
