@@ -6,9 +6,9 @@ name per test, every process ended by PID) and check the file against what was s
   * a recorded lockstep run: `hunt report --json` equals `hunt up --json` (but wall_s,
     realtime_factor, startup_s, recording) and the truth in the file equals `--trajectory`
     bit for bit;
-  * every foxglove.* message validates against ../shared/foxglove-schemas/ (the official
-    schemas beside the clone), every raw message against its channel's JSON Schema; one
-    SceneUpdate per tick with every live robot;
+  * every foxglove.* message validates against the official Foxglove schemas (the packaged
+    copies, pinned by their SHA-256), every raw message against its channel's JSON Schema;
+    one SceneUpdate per tick with every live robot;
   * a SIGKILLed recorder: `hunt mcap recover` keeps all but the last open chunk (<= 64 KiB);
   * robots joining and leaving while recording appear as new channels and in
     `hunt report`'s membership_events;
@@ -19,6 +19,7 @@ name per test, every process ended by PID) and check the file against what was s
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -56,7 +57,14 @@ from tools.plots import FIGURE_NAMES
 from tools.scenario_files import BUILTINS, load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_SCHEMAS = Path(__file__).resolve().parents[2] / "shared" / "foxglove-schemas"
+# SHA-256 of the official Foxglove JSON schemas (foxglove-schemas, as published): the packaged
+# copies in tools/foxglove_schemas/ must be these files byte for byte, so the tests validate
+# against the official schemas without reading anything outside the repository.
+OFFICIAL_SCHEMA_SHA256 = {
+    "foxglove.FrameTransforms": "95a598789fd7e5a588448cd527fce6a90830a64613ed0daa514a954f7c597099",
+    "foxglove.Log": "9602ec5df10d88c9da8b73b1979f9eeaa32802de744ba1f7887dfc3a09b4d932",
+    "foxglove.SceneUpdate": "d06db9b671fee79f44bade5853a76e4ac3dce1902b6f619a241c802b7d06d138",
+}
 
 RUN_TIMEOUT_S = 90.0  # s wall, one recorded lockstep run of 20 simulated s (~5 s here)
 REPORT_TIMEOUT_S = 60.0  # s wall, `hunt report` / `hunt mcap recover` of such a file
@@ -75,10 +83,15 @@ MEMBERSHIP_RUN_S = 16.0
 DISK_LIMIT_KIB = 400  # "disk full" after 400 KiB: a few dozen chunks of a 4-robot run
 
 
-def shared_schemas() -> dict[str, dict]:
-    if not SHARED_SCHEMAS.is_dir():
-        pytest.fail(f"the official Foxglove schemas are missing: {SHARED_SCHEMAS}")
-    return {f"foxglove.{p.stem}": json.loads(p.read_text()) for p in SHARED_SCHEMAS.glob("*.json")}
+def official_schemas() -> dict[str, dict]:
+    """The official schemas, read from the package once their digests are checked."""
+    out = {}
+    for name, digest in OFFICIAL_SCHEMA_SHA256.items():
+        data = F.schema_data(name)
+        if hashlib.sha256(data).hexdigest() != digest:
+            pytest.fail(f"the packaged schema of {name} is not the official one (SHA-256 differs)")
+        out[name] = json.loads(data)
+    return out
 
 
 def validator(schema: dict):
@@ -258,9 +271,9 @@ def test_read_recording_refuses_bad_input_with_one_line(case):
 
 
 def test_packaged_foxglove_schemas_are_the_official_ones():
-    official = shared_schemas()
-    for name in F.SCHEMA_FILES:
-        assert json.loads(F.schema_data(name)) == official[name], name
+    assert set(F.SCHEMA_FILES) == set(OFFICIAL_SCHEMA_SHA256)
+    for name, digest in OFFICIAL_SCHEMA_SHA256.items():
+        assert hashlib.sha256(F.schema_data(name)).hexdigest() == digest, name
 
 
 def _truth(k: int, robots: tuple[int, ...]) -> P.Truth:
@@ -271,7 +284,7 @@ def _truth(k: int, robots: tuple[int, ...]) -> P.Truth:
 
 
 def test_foxglove_messages_of_a_scene_validate_and_delete_robots_that_left():
-    schemas = shared_schemas()
+    schemas = official_schemas()
     checks = {name: validator(schemas[name]) for name in F.SCHEMA_FILES}
     scene = F.SceneBuilder(F.SceneParams.from_scenario(Scenario()))
     msgs = []
@@ -373,7 +386,7 @@ def test_truth_in_the_file_equals_the_trajectory_bit_for_bit(recorded):
 
 def test_every_message_validates_and_every_tick_has_a_scene_with_every_robot(recorded):
     summary, msgs = read_all(recorded["file"])
-    official = shared_schemas()
+    official = official_schemas()
     checks: dict[str, object] = {}
     counts: dict[str, int] = defaultdict(int)
     truth_by_seq: dict[int, tuple[int, ...]] = {}
