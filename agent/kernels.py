@@ -99,3 +99,16 @@ def warm() -> float:
     bank_update_predict(x, P, z, np.zeros((1, 2)), 0.0, 0.0, np.array([-40.0, -20.0, 0.1, 1.0, 0.1, 0.1, 0.1]),
                         np.array([1.0, 0.5, 0.1]), 0.05, np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)))
     return time.perf_counter() - t0 if _state["ok"] else 0.0
+
+
+def prepare() -> tuple[float, bool]:
+    """warm(), and whether it compiled (True) or loaded numba's cache (False): (seconds,
+    compiled). (0.0, False) without the kernels."""
+    if not _load():
+        return 0.0, False
+    stats = _state["bank_update_predict"].stats
+    misses = sum(stats.cache_misses.values())  # a fork inherits its parent's counts
+    took = warm()
+    if not _state.get("ok"):
+        return 0.0, False
+    return took, sum(stats.cache_misses.values()) > misses

@@ -28,7 +28,7 @@ from agent import kernels
 from agent import protocol as P
 from agent.brain import Brain
 from agent.scenario import ScenarioError, scenario_from_dict
-from agent.transport import has_router, open_session
+from agent.transport import has_router, open_error, open_session
 
 EXIT_OK = 0
 EXIT_WORLD_LOST = 1
@@ -134,7 +134,7 @@ class AgentNode:
         try:
             session = open_session("client", connect=[self.connect])
         except zenoh.ZError as exc:
-            log(self.robot, f"error: cannot reach the router at {self.connect}: {exc}")
+            log(self.robot, f"error: {open_error(exc, self.connect)}")
             return EXIT_NO_WORLD
         try:
             return self._serve(session)
@@ -152,9 +152,11 @@ class AgentNode:
         ]
         # compile / load the estimator's kernels before asking for a body: the first compile
         # takes seconds, and a lockstep world would count those ticks as missed
-        took = kernels.warm()
-        if took > 1.0:
+        took, compiled = kernels.prepare()
+        if compiled:
             log(self.robot, f"compiled the estimator kernels in {took:.1f} s (cached for later runs)")
+        elif took > 1.0:
+            log(self.robot, f"loaded the estimator kernels from numba's cache in {took:.1f} s")
         if not kernels.available():
             log(self.robot, f"estimator kernels off, using the numpy path: {kernels.why_not()}")
         reply = self.join(session)

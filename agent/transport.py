@@ -101,6 +101,27 @@ def open_session(mode: str, connect=(), listen=(), credentials: Credentials | No
     return zenoh.open(cfg)
 
 
+def open_error(exc: BaseException, endpoint: str, credentials: Credentials | None | str = FROM_ENV) -> str:
+    """One line saying why a session on `endpoint` could not open, from zenoh's error (whose
+    text names zenoh's own source files): for a listener "address in use"; for a client that
+    no router answered, or that a router refused (zenoh does not tell the two apart)."""
+    text = str(exc)
+    if "Address already in use" in text or "os error 98" in text:
+        return f"cannot listen on {endpoint}: address in use"
+    if "Can not create a new TCP listener" in text or "cannot assign requested address" in text.lower():
+        return f"cannot listen on {endpoint}: {text.split(' at /')[0].split(': [')[0]}"
+    if "Unable to connect" in text:
+        if credentials is FROM_ENV:
+            try:
+                credentials = credentials_from_env()
+            except CredentialsError:
+                credentials = None
+        who = (f"or it refused user {credentials.user!r} (wrong password?)" if credentials is not None
+               else "or it requires credentials (--user, --password-file)")
+        return f"cannot reach the router at {endpoint}: no router listens there, {who}"
+    return f"cannot open a zenoh session on {endpoint}: {text.split(' at /')[0]}"
+
+
 def payload_bytes(sample) -> bytes:
     return sample.payload.to_bytes()
 

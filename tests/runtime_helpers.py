@@ -80,6 +80,39 @@ def children_of(pid: int) -> dict[int, int]:
     return out
 
 
+def descendants_of(pid: int) -> dict[int, int]:
+    """{pid: start time} of every process below `pid` (children, their children, ...):
+    `hunt up`'s agents are children of its agent server (tools/agent_server.py)."""
+    out: dict[int, int] = {}
+    todo = [pid]
+    while todo:
+        kids = children_of(todo.pop())
+        out.update(kids)
+        todo.extend(kids)
+    return out
+
+
+def proc_role(pid: int) -> str:
+    """What a process of `hunt up` is: 'router', 'record', 'world', 'agent' (forked:
+    its name says so), 'agent-server', 'resource-tracker' (multiprocessing's) or ''.
+    Processes started as `python -m tools CMD` are CMD ('router', 'record', 'world')."""
+    try:
+        comm = Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return ""
+    if comm == "hunt-agent":
+        return "agent"
+    if comm == "hunt-agent-srv":
+        return "agent-server"
+    argv = proc_cmdline(pid)
+    if any("resource_tracker" in a for a in argv):
+        return "resource-tracker"
+    for i, a in enumerate(argv[:-1]):
+        if a == "-m" and argv[i + 1] == "tools" and i + 2 < len(argv):
+            return argv[i + 2]
+    return ""
+
+
 def alive(pid: int, start_ticks: int) -> bool:
     """True if that very process (same PID and start time) still runs (zombies count as dead)."""
     st = proc_stat(pid)

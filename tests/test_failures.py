@@ -19,8 +19,8 @@ import pytest
 
 from agent import protocol as P
 from tools.mcap_io import open_recording
-from tests.runtime_helpers import ClockWatch, Procs, alive, children_of, client_session, loopback_endpoint, \
-    no_traceback, proc_cmdline, wait_for
+from tests.runtime_helpers import ClockWatch, Procs, alive, client_session, descendants_of, loopback_endpoint, \
+    no_traceback, proc_cmdline, proc_role, wait_for
 
 STOP_AT_S = 30.0  # simulated s
 DEADLINE_S = 0.2  # lockstep wall-clock deadline per tick
@@ -80,7 +80,7 @@ def test_a_stopped_robot_is_dropped_and_rejoins_after_sigcont(tmp_path):
           f"slack), back {rejoin_wall:.2f} s after SIGCONT; robot {VICTIM} events {events}")
     assert [kind for _, _, kind in events] == ["join", "leave", "join"], events
     assert events[1][0] >= STOP_AT_S
-    assert f"dropping robot {VICTIM}: missed {MAX_MISSES} deadlines" in world.stderr()
+    assert f"robot {VICTIM} left at t = " in world.stderr() and f"dropped, missed {MAX_MISSES} deadlines" in world.stderr()
     assert "re-joined run" in agents[VICTIM].stderr()
 
 
@@ -92,14 +92,15 @@ def test_world_killed_mid_run_everything_ends_and_the_recording_opens(tmp_path):
     kids: dict[int, int] = {}
     try:
         def running() -> bool:
-            kids.update(children_of(up.pid))
+            kids.update(descendants_of(up.pid))
             assert up.poll() is None, "hunt up exited early"
-            return any("world" in proc_cmdline(p) for p in kids) and len(kids) >= 7 and rec.exists()
+            return sum(proc_role(p) == "agent" for p in kids) == 4 and "world" in map(proc_role, kids) \
+                and rec.exists()
 
         wait_for(running, 60.0, "hunt up to start its run")
         time.sleep(3.0)  # a few simulated seconds are recorded
-        kids.update(children_of(up.pid))
-        world = [p for p in kids if "world" in proc_cmdline(p)][0]
+        kids.update(descendants_of(up.pid))
+        world = [p for p in kids if proc_role(p) == "world"][0]
         t0 = time.monotonic()
         os.kill(world, signal.SIGKILL)
         _, err = up.communicate(timeout=ALL_GONE_MAX_S + 20)
@@ -160,7 +161,7 @@ def test_a_router_restart_during_a_realtime_run_is_survived(tmp_path, signum):
     late = int(done.split("late ")[1].split()[0])
     kept = int(done.split("router outages ")[1].split(",")[0])
     print(f"\n[router restart] {done}")
-    assert "dropping robot" not in world.stderr()
+    assert "dropped, missed" not in world.stderr()
     assert kept == 2, "both robots' tokens vanished with the router and were kept"
     assert late > 0, "the outage shows as late (held) commands"
     # a router that ends cleanly undeclares the world's token to the agents while they still

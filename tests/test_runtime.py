@@ -27,6 +27,7 @@ import re
 import signal
 import time
 import uuid
+from collections import Counter
 
 import numpy as np
 import pytest
@@ -41,12 +42,13 @@ from tests.runtime_helpers import (
     StatsWatch,
     alive,
     alive_robots,
-    children_of,
     client_session,
+    descendants_of,
     garbage,
     loopback_endpoint,
     no_traceback,
     proc_cmdline,
+    proc_role,
     template,
     wait_for,
 )
@@ -74,7 +76,9 @@ NO_WORLD_JOIN_TIMEOUT_S = 2.0  # --join-timeout-s of the agent that finds no wor
 NO_WORLD_EXIT_MAX_S = 4.5  # s wall, process start -> exit status 3 (issue: "within ~4 s")
 UP_STARTED_TIMEOUT_S = 30.0  # s wall, until `hunt up` printed "starting"
 UP_EXIT_MAX_S = 10.0  # s wall, `hunt up` must end within this after a signal / a dead child
-CHILDREN_OF_UP = 7  # router + recorder + world + 4 agents of the hunt scenario
+# every process of a 4-robot `hunt up`: router, recorder, world, the agent server and
+# multiprocessing's resource tracker (tools/agent_server.py), and the 4 agents
+ROLES_OF_UP = {"router": 1, "record": 1, "world": 1, "agent-server": 1, "resource-tracker": 1, "agent": 4}
 GARBAGE_SEED = 20240601  # rng of the garbage payloads
 GARBAGE_PER_WORLD_KEY = 150  # payloads per actuate/radio key
 GARBAGE_PER_SENSE_KEY = 400  # payloads per agent sense key
@@ -240,7 +244,8 @@ def test_robots_join_and_leave_a_running_world(procs, endpoint, session, run_nam
           f"longest clock gap {max(g for g, _ in watch.gaps_s):.2f} s wall; stats {stats.get(P.key_world(run, 'stats'))}")
     assert t_kill >= KILL_AT_S
     assert t_kill <= t_leave <= t_kill + LEAVE_TOL_S, (t_kill, t_leave)
-    assert f"dropping robot {victim}" not in world.stderr(), "removed for missed deadlines, not by liveliness"
+    assert f"robot {victim} left at t = " in world.stderr() and "liveliness token vanished" in world.stderr()
+    assert "dropped, missed" not in world.stderr(), "removed for missed deadlines, not by liveliness"
     k_join, k_leave = round(joins3[0] / DT_S), round(t_leave / DT_S)
     for k, m in collector.truth.items():
         assert (3 in m.robots) == (k >= k_join), k
@@ -424,14 +429,20 @@ def start_up_and_collect_children(procs: Procs, run: str, *args: str):
     kids: dict[int, int] = {}
 
     def started() -> bool:
-        kids.update(children_of(up.pid))
+        kids.update(descendants_of(up.pid))
         procs.adopt(kids)  # the cleanup ends them too if hunt up did not
         assert up.poll() is None, f"hunt up exited early: {up.stderr()[-2000:]}"
-        return "starting" in up.stderr() and len(kids) >= CHILDREN_OF_UP
+        return "starting" in up.stderr() and roles(kids) == ROLES_OF_UP
 
     wait_for(started, UP_STARTED_TIMEOUT_S, "hunt up to start its run")
-    kids.update(children_of(up.pid))
+    kids.update(descendants_of(up.pid))
     return up, kids
+
+
+def roles(kids: dict[int, int]) -> dict[str, int]:
+    """How many of each role among the processes of `kids` that still run (the agent
+    server's short-lived readiness fork has come and gone)."""
+    return dict(Counter(role for role in map(proc_role, kids) if role))
 
 
 def assert_all_gone(kids: dict[int, int], up) -> None:
@@ -443,7 +454,7 @@ def assert_all_gone(kids: dict[int, int], up) -> None:
 def test_hunt_up_ends_every_child_on_a_signal(procs, run_name, signum):
     up, kids = start_up_and_collect_children(procs, run_name, "--duration", "60", "--clock", "realtime",
                                              "--rate", "4")
-    assert len(kids) == CHILDREN_OF_UP, [proc_cmdline(p) for p in kids]
+    assert roles(kids) == ROLES_OF_UP, [proc_cmdline(p) for p in kids]
     t0 = time.monotonic()
     up.signal(signum)
     rc = up.wait(UP_EXIT_MAX_S)
@@ -456,7 +467,7 @@ def test_hunt_up_ends_every_child_on_a_signal(procs, run_name, signum):
 def test_hunt_up_ends_when_a_child_dies(procs, run_name):
     up, kids = start_up_and_collect_children(procs, run_name, "--duration", "60", "--clock", "realtime",
                                              "--rate", "4")
-    worlds = [pid for pid in kids if "world" in proc_cmdline(pid)]
+    worlds = [pid for pid in kids if proc_role(pid) == "world"]
     assert len(worlds) == 1, [proc_cmdline(p) for p in kids]
     t0 = time.monotonic()
     os.kill(worlds[0], signal.SIGKILL)
@@ -464,7 +475,7 @@ def test_hunt_up_ends_when_a_child_dies(procs, run_name):
     print(f"\n[hunt up, world killed] exit {rc} after {time.monotonic() - t0:.2f} s")
     assert rc != 0
     assert_all_gone(kids, up)
-    assert "world exited with status -9" in up.stderr(), up.stderr()[-2000:]
+    assert "the world died (killed by SIGKILL)" in up.stderr(), up.stderr()[-2000:]
 
 
 # ----------------------------------------------------------------------- 7. realtime smoke

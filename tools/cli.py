@@ -12,6 +12,7 @@ import json
 import math
 import os
 import sys
+import tempfile
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -438,6 +439,63 @@ def _load(args: argparse.Namespace):
     )
 
 
+def _writable_dir(flag: str, path: str) -> None:
+    """DIR of an output flag: created if missing, and a file can be made in it; else a
+    UsageError naming the flag (before any run starts)."""
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as e:
+        raise UsageError(f"{flag} {path}: cannot write there ({e.strerror or e})") from None
+
+
+def _writable_file(flag: str, path: str, make_parent: bool = False) -> None:
+    """FILE of an output flag: not a directory, in a folder that exists (or `make_parent`)
+    and takes a new file; else a UsageError naming the flag (before any run starts)."""
+    target = Path(path)
+    if target.is_dir():
+        raise UsageError(f"{flag} {path}: is a directory, not a file")
+    parent = target.parent
+    try:
+        if make_parent:
+            parent.mkdir(parents=True, exist_ok=True)
+        elif not parent.is_dir():
+            raise UsageError(f"{flag} {path}: the folder {parent} does not exist")
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+        if target.exists() and not os.access(target, os.W_OK):
+            raise UsageError(f"{flag} {path}: the file exists and is not writable")
+    except OSError as e:
+        raise UsageError(f"{flag} {path}: cannot write there ({e.strerror or e})") from None
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Every output path of the command line is writable, checked before anything runs."""
+    if getattr(args, "plots", None):
+        _writable_dir("--plots", args.plots)
+    if getattr(args, "trajectory", None):
+        _writable_file("--trajectory", args.trajectory)
+    if getattr(args, "record", None):
+        _writable_file("--record", args.record, make_parent=True)
+
+
+def _warn_window(scenario) -> None:
+    """One warning when the run ends before (or inside) its evaluation window run.window_s."""
+    run = scenario.run
+    w0, w1 = run.window_s
+    if run.duration_s >= w1:
+        return
+    if run.duration_s < w0:
+        what = f"before its evaluation window run.window_s = [{w0:g}, {w1:g}] s: the window metrics will be '-'"
+    else:
+        what = (f"inside its evaluation window run.window_s = [{w0:g}, {w1:g}] s: the window metrics cover "
+                f"[{w0:g}, {run.duration_s:g}] s only")
+    fit = f"{max(0.0, run.duration_s / 2):g}, {run.duration_s:g}"
+    print(f"{PROG}: warning: the run ends at {run.duration_s:g} s, {what}; set the window with "
+          f"--set 'run.window_s=[{fit}]' or run longer with --duration {w1:g}", file=sys.stderr, flush=True)
+
+
 def _positive(name: str, value: float) -> None:
     if not (value > 0 and math.isfinite(value)):
         raise UsageError(f"{name} must be > 0, got {value}")
@@ -511,6 +569,8 @@ def wrote_files(prog: str, out_dir, paths) -> None:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     scenario = _load(args)
+    _check_outputs(args)
+    _warn_window(scenario)
     from tools.sim import run  # imported only once the scenario is valid
 
     start = time.perf_counter()
@@ -537,13 +597,22 @@ def cmd_up(args: argparse.Namespace) -> int:
             access_control([], args.run)
         except AclError as e:
             raise UsageError(f"--run: {e} (or use --no-auth)") from None
+    _check_outputs(args)
+    if not args.no_record and not args.record:  # the default runs/<time>-<scenario>.mcap
+        _writable_dir("the recordings folder", "runs")
+    _warn_window(scenario)
     from tools.launcher import up
 
     status, log, extra = up(args, scenario)
     if log is None:
         return status or 1
     wall_s = extra.pop("wall_s")
+    interrupted = extra.pop("interrupted", False)
     out = _finish(args, scenario, log, wall_s, extra)
+    if interrupted:  # what ran until the signal; the recording (if any) is complete
+        print(f"{PROG}: interrupted at t = {float(log.t[-1]):g} s of {scenario.run.duration_s:g} s; "
+              f"the summary covers what ran" + (f"; recording {extra['recording']}" if extra.get("recording") else ""),
+              file=sys.stderr, flush=True)
     return status or out
 
 

@@ -11,6 +11,7 @@ on Ctrl-C, SIGTERM, or a child that dies (children also get SIGTERM if the launc
 from __future__ import annotations
 
 import ctypes
+import errno
 import os
 import signal
 import socket
@@ -27,6 +28,7 @@ from agent import protocol as P
 from agent.params import Scenario
 from agent.transport import ENV_KEYS, open_session
 from tools.acl import RunCredentials, robot_user
+from tools.agent_server import AgentProcess, AgentServer
 from tools.runlog import RunLog
 
 PR_SET_PDEATHSIG = 1
@@ -67,6 +69,30 @@ def endpoint_address(endpoint: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
+def port_in_use(endpoint: str) -> bool:
+    """True when something already listens on the tcp endpoint (as a router would bind it:
+    SO_REUSEADDR, so a port in TIME_WAIT is free)."""
+    host, port = endpoint_address(endpoint)
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            return exc.errno == errno.EADDRINUSE
+    return False
+
+
+def exit_text(rc: int) -> str:
+    """'exit status 3' or 'killed by SIGKILL'."""
+    if rc < 0:
+        try:
+            return f"killed by {signal.Signals(-rc).name}"
+        except ValueError:
+            return f"killed by signal {-rc}"
+    return f"exit status {rc}"
+
+
 def wait_listening(endpoint: str, timeout_s: float, proc: subprocess.Popen) -> bool:
     host, port = endpoint_address(endpoint)
     t_end = time.monotonic() + timeout_s
@@ -98,18 +124,25 @@ class Children:
             stderr=sys.stderr.fileno(),
             env={**base, PARENT_ENV: str(os.getpid()), **(env or {})},
         )
+        return self.add(name, p)
+
+    def add(self, name: str, p):
+        """A process started elsewhere (an agent forked by tools.agent_server)."""
         self.procs.append((name, p))
         return p
 
     def failed(self) -> list[tuple[str, int]]:
         return [(n, p.returncode) for n, p in self.procs if p.returncode not in (None, 0)]
 
-    def end_all(self, grace_s: float = 3.0) -> None:
-        for _, p in self.procs:
+    def end_all(self, grace_s: float = 3.0, first: list[subprocess.Popen] | None = None) -> None:
+        """SIGTERM to every process still running (or only to `first`), SIGKILL to those
+        still there `grace_s` later."""
+        procs = [p for _, p in self.procs] if first is None else first
+        for p in procs:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
         t_end = time.monotonic() + grace_s
-        for _, p in self.procs:
+        for p in procs:
             try:
                 p.wait(timeout=max(0.0, t_end - time.monotonic()))
             except subprocess.TimeoutExpired:
@@ -454,6 +487,75 @@ class Interrupted(Exception):
     pass
 
 
+class LaunchError(Exception):
+    """A part of `hunt up` that cannot start: one line, exit status 1."""
+
+
+def phase(clock: P.Clock | None) -> str:
+    """Where the run was, from the world's latest clock, for a message."""
+    if clock is None or (clock.state == "waiting" and clock.k == 0):
+        return "while waiting for robots to join"
+    if clock.state == "done":
+        return "after the run ended"
+    return f"during the run (t = {clock.t_s:.1f} s)"
+
+
+def held(builder: RunLogBuilder) -> RunLog | None:
+    """The RunLog of the ticks the run got to (a run that ended early reports what it held)."""
+    if not builder.ticks:
+        return None
+    return builder.build().first(max(builder.ticks) + 1)
+
+
+def scenario_argv(args) -> list[str]:
+    out = [args.scenario]
+    for s in args.sets or ():
+        out += ["--set", s]
+    for flag, value in (("--robots", args.robots), ("--duration", args.duration), ("--seed", args.seed)):
+        if value is not None:
+            out += [flag, str(value)]
+    return out
+
+
+class Interrupted(Exception):
+    pass
+
+
+class LaunchError(Exception):
+    """A part of `hunt up` that cannot start: one line, exit status 1."""
+
+
+def phase(clock: P.Clock | None) -> str:
+    """Where the run was, from the world's latest clock, for a message."""
+    if clock is None or (clock.state == "waiting" and clock.k == 0):
+        return "while waiting for robots to join"
+    if clock.state == "done":
+        return "after the run ended"
+    return f"during the run (t = {clock.t_s:.1f} s)"
+
+
+def held(builder: RunLogBuilder) -> RunLog | None:
+    """The RunLog of the ticks the run got to (a run that ended early reports what it held)."""
+    if not builder.ticks:
+        return None
+    return builder.build().first(max(builder.ticks) + 1)
+
+
+def prepare_kernels() -> None:
+    """Compile (or load) the agents' estimator kernels once before any agent starts, so N
+    agents do not all compile them at once on a fresh machine; one line says which."""
+    from agent import kernels
+
+    if not kernels.available():
+        print(f"hunt up: estimator kernels off ({kernels.why_not()}); the agents run the numpy path",
+              file=sys.stderr, flush=True)
+        return
+    took, compiled = kernels.prepare()
+    if compiled:
+        print(f"hunt up: compiled the estimator kernels in {took:.1f} s (cached for later runs)",
+              file=sys.stderr, flush=True)
+
+
 RECORDER_READY_TIMEOUT_S = 20.0  # s wall, recorder start -> its liveliness token is visible
 RECORDER_QUIET_S = 10.0  # s wall after the run: the recorder normally ends by itself by then
 RECORDER_DRAIN_TIMEOUT_S = 600.0  # s wall, SIGTERM -> the recorder wrote what it had received
@@ -527,9 +629,14 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
     def cred(user: str) -> dict | None:  # a child's environment: its user and password
         return None if auth is None else auth.env(user)
 
-    def agent(rid: int) -> subprocess.Popen:
-        return children.spawn("agent", ["agent", "--connect", listen, "--run", run, "--id", str(rid)],
-                              env=cred(robot_user(rid)))
+    server = AgentServer(drop_env=ENV_KEYS)
+
+    def agent(rid: int) -> AgentProcess:
+        try:
+            p = server.spawn(["agent", "--connect", listen, "--run", run, "--id", str(rid)], env=cred(robot_user(rid)))
+        except (OSError, EOFError) as exc:  # the server is gone (killed?)
+            raise LaunchError(f"cannot start agent {rid}: the agent server is gone ({exc})") from None
+        return children.add("agent", p)
     # ---- end of access control setup
     children = Children()
     collector = Collector()
@@ -543,10 +650,17 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
 
     old = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     session = None
+    world = None
+    t_launch = time.monotonic()
     try:
+        if port_in_use(listen):  # else the router fails after we connected to whoever is there
+            print(f"hunt: error: cannot listen on {listen}: address in use", file=sys.stderr)
+            return 2, None, {}
         router = children.spawn("router", ["router", "--listen", listen]
                                 + ([] if auth is None else ["--dictionary", str(auth.dictionary), "--run", run]))
         if not wait_listening(listen, 10.0, router):
+            if router.poll() is not None:  # it said why (e.g. the address is in use)
+                return 2, None, {}
             print(f"hunt: error: the router did not come up on {listen}", file=sys.stderr)
             return 1, None, {}
         session = open_session("client", connect=[listen],
@@ -557,29 +671,32 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
             session.declare_subscriber(P.key_world(run, "clock"), collector.on_clock),
             session.declare_subscriber(P.key_world(run, "stats"), collector.on_stats),
         ]
+        server.start()  # imports and the kernels, once for every agent, while the recorder starts
         if record is not None:
             recorder = children.spawn(
                 "recorder",
                 ["record", record, *scenario_argv(args), "--connect", listen, "--run", run, "--clock", args.clock],
                 env=cred("recorder"),
             )
-            if not wait_recorder(session, run, recorder, RECORDER_READY_TIMEOUT_S):
-                print(f"hunt: error: the recorder did not get ready (run '{run}', file {record})", file=sys.stderr)
-                return 1, None, {}
+        if recorder is not None and not wait_recorder(session, run, recorder, RECORDER_READY_TIMEOUT_S):
+            print(f"hunt: error: the recorder did not get ready (run '{run}', file {record})", file=sys.stderr)
+            return 1, None, {}
+        server.wait_ready()  # the world starts once every agent can start at once
         world = children.spawn(
             "world",
             ["world", *scenario_argv(args), "--connect", listen, "--run", run, "--clock", args.clock,
              "--deadline-s", str(args.deadline_s), "--rate", str(args.rate)],
             env=cred("world"),
         )
-        agents: dict[int, subprocess.Popen] = {}  # robot id -> its process
+        agents: dict[int, AgentProcess] = {}  # robot id -> its process
+        # the agents start at once (forks): let the world's join queryable be up first
+        while collector.clock is None and world.poll() is None and router.poll() is None:
+            time.sleep(0.01)
         for rid in range(sc.run.robots):  # ids as tools.sim gives them
             agents[rid] = agent(rid)
         schedule = Schedule(sc)
-        t_start = time.monotonic()
         while world.poll() is None:
-            dead = [(n, p.returncode) for n, p in children.procs if n == "router" and p.poll() is not None]
-            if dead:
+            if router.poll() is not None:
                 print("hunt: error: the router exited during the run", file=sys.stderr)
                 break
             for kind, rid in schedule.due(collector.clock, args.clock):
@@ -588,32 +705,40 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
                 elif rid in agents and agents[rid].poll() is None:
                     agents[rid].send_signal(signal.SIGTERM)  # the world removed it at its tick
             time.sleep(0.01 if schedule.pending else 0.05)
-        wall = time.monotonic() - t_start
-        collector.done.wait(timeout=2.0)
-        time.sleep(0.3)  # the last estimates may trail the world's final message
-        for n, p in children.procs:
-            if n == "agent":
-                try:
-                    p.wait(timeout=5.0)
-                except subprocess.TimeoutExpired:
-                    pass
-        end_recorder(recorder, world.returncode == 0)
+        wall = time.monotonic() - t_launch
+        world_ok = world.returncode == 0
+        if world.returncode is not None and not world_ok:
+            print(f"hunt: error: the world died ({exit_text(world.returncode)}) {phase(collector.clock)}; "
+                  "ending every process", file=sys.stderr, flush=True)
+            children.end_all(grace_s=1.5, first=[p for n, p in children.procs if n != "recorder"])
+        else:
+            collector.done.wait(timeout=2.0)
+            time.sleep(0.3)  # the last estimates may trail the world's final message
+            t_end = time.monotonic() + 5.0  # agents end by themselves once the run is done
+            for n, p in children.procs:
+                if n == "agent":
+                    try:
+                        p.wait(timeout=max(0.0, t_end - time.monotonic()))
+                    except subprocess.TimeoutExpired:
+                        pass
+        end_recorder(recorder, world_ok)
         for s in subs:
             s.undeclare()
-        failed = [f for f in children.failed() if f[0] != "router"]
-        status = 0 if world.returncode == 0 and not failed else 1
-        for name, rc in failed:
-            print(f"hunt: error: {name} exited with status {rc}", file=sys.stderr)
+        failed = [f for f in children.failed() if f[0] not in ("router", "world")]
+        if world_ok:  # after a world failure its agents' statuses say nothing more
+            for name, rc in failed:
+                print(f"hunt: error: {name} exited with status {rc}", file=sys.stderr)
+        status = 0 if world_ok and not failed else 1
         built = collector.build(sc, args.clock)
         if collector.lost:
             print(f"hunt: warning: {collector.lost} truth/estimate messages could not be kept "
                   f"(temporary directory full?); the summary misses them", file=sys.stderr)
         missing = [k for k in range(sc.run.steps + 1) if k not in built.ticks]
-        if world.returncode == 0 and missing:
+        if world_ok and missing:
             print(f"hunt: error: {len(missing)} ticks of truth never arrived (first: {missing[0]})",
                   file=sys.stderr)
             status = 1
-        log = built.build() if built.ticks else None
+        log = held(built)
         collector.close()
         # wall_s: the world's tick loop (what real-time factor means); startup_s: the rest
         tick_wall = collector.world_wall_s if collector.world_wall_s is not None else wall
@@ -624,9 +749,30 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
             "recording": record if recorder is not None and recorder.returncode == 0 else None,
         }
         return status, log, extra
+    except LaunchError as exc:
+        print(f"hunt: error: {exc}", file=sys.stderr, flush=True)
+        return 1, None, {}
     except Interrupted:
-        print(f"hunt: interrupted (signal {got_signal[-1]}); ending every process", file=sys.stderr)
-        return 130 if got_signal[-1] == signal.SIGINT else 143, None, {}
+        signame = signal.Signals(got_signal[-1]).name
+        print(f"hunt: interrupted ({signame}) {phase(collector.clock)}; ending every process", file=sys.stderr,
+              flush=True)
+        status = 130 if got_signal[-1] == signal.SIGINT else 143
+        for s in (signal.SIGINT, signal.SIGTERM):  # a second Ctrl-C must not cut the file short
+            signal.signal(s, signal.SIG_IGN)
+        children.end_all(grace_s=1.5, first=[p for n, p in children.procs if n != "recorder"])
+        end_recorder(recorder, run_ok=False)
+        log = held(collector.build(sc, args.clock)) if len(collector.raw_truth) else None
+        collector.close()
+        wall = time.monotonic() - t_launch
+        tick_wall = collector.world_wall_s if collector.world_wall_s is not None else wall
+        extra = {
+            "wall_s": tick_wall,
+            "startup_s": None,
+            "messages": collector.stats or {"rejected": None, "late": None},
+            "recording": record if recorder is not None and recorder.returncode == 0 else None,
+            "interrupted": True,
+        }
+        return status, log, extra
     finally:
         for s, h in old.items():
             signal.signal(s, h)
@@ -634,6 +780,7 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
             end_recorder(recorder, run_ok=False)  # no-op after a normal end; else a complete file
         finally:
             children.end_all()
+            server.close()
         if session is not None:
             session.close()
         if auth is not None:

@@ -30,7 +30,7 @@ import zenoh
 
 from agent import protocol as P
 from agent.params import Scenario
-from agent.transport import has_router, open_session
+from agent.transport import has_router, open_error, open_session
 from tools import foxglove as F
 from tools import mcap_io as M
 
@@ -185,7 +185,7 @@ class Recorder:
         try:
             session = self._session = open_session("client", connect=[self.connect])
         except zenoh.ZError as exc:
-            log(f"error: cannot reach the router at {self.connect}: {exc}")
+            log(f"error: {open_error(exc, self.connect)}")
             return EXIT_NO_ROUTER
         f = None
         decl = []

@@ -16,8 +16,9 @@ import json
 import signal
 import sys
 import threading
+import time
 
-from agent.transport import open_session
+from agent.transport import open_error, open_session
 from tools.acl import access_control, read_dictionary
 
 
@@ -114,7 +115,7 @@ def main(args) -> int:
         # a router never presents credentials of its own: it does not connect anywhere
         session = open_session("router", listen=[args.listen], credentials=None, extra=extra)
     except Exception as exc:  # zenoh raises ZError for a busy or malformed endpoint
-        print(f"hunt: error: cannot listen on {args.listen}: {exc}", file=sys.stderr)
+        print(f"hunt: error: {open_error(exc, args.listen)}", file=sys.stderr)
         return 2
     scope = f"access control on (run {args.run!r})" if args.dictionary else "no access control"
     print(f"[router] listening on {args.listen}, {scope}", file=sys.stderr, flush=True)

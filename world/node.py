@@ -28,7 +28,7 @@ import zenoh
 from agent import protocol as P
 from agent.params import Scenario
 from agent.scenario import scenario_to_dict
-from agent.transport import has_router, open_session
+from agent.transport import has_router, open_error, open_session
 from world.core import World
 
 EXIT_OK = 0
@@ -338,7 +338,7 @@ class WorldNode:
         out = []
         for rid in leaves:  # scheduled leaves: removed now; the launcher ends its agent
             if rid in self.world.robots:
-                log(f"t = {t:g} s: scheduled leave of robot {rid}")
+                log(f"robot {rid} left at t = {t:g} s: scheduled leave ([schedule] events)")
                 self.world.remove_robot(rid)
                 self.misses.pop(rid, None)
                 self.members.retire(rid)
@@ -351,6 +351,7 @@ class WorldNode:
         self.to_drop = set()
         for rid in sorted(gone):
             if rid in self.world.robots:
+                log(f"robot {rid} left at t = {t:g} s: its liveliness token vanished (the agent ended or was killed)")
                 self.world.remove_robot(rid)
                 self.misses.pop(rid, None)
                 out.append((t, rid, "leave"))
@@ -362,7 +363,7 @@ class WorldNode:
         return out
 
     def _drop(self, rid: int, why: str) -> tuple[float, int, str]:
-        log(f"dropping robot {rid}: {why}")
+        log(f"robot {rid} left at t = {self.world.t:g} s: dropped, {why} (it may re-join)")
         self.world.remove_robot(rid)
         self.misses.pop(rid, None)
         self.members.drop(rid)
@@ -396,7 +397,7 @@ class WorldNode:
         try:
             session = open_session("client", connect=[self.connect])
         except zenoh.ZError as exc:
-            log(f"error: cannot reach the router at {self.connect}: {exc}")
+            log(f"error: {open_error(exc, self.connect)}")
             return EXIT_NO_ROUTER
         try:
             return self._serve(session)
