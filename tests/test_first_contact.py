@@ -38,7 +38,7 @@ START_TIMEOUT_S = 60.0  # s wall, `hunt up` until its world runs
 # issue 11's start-up targets (empty cache <= 8 s, filled <= 3 s on 2 idle cores) are measured
 # by benchmarks/bench_startup.py; here only a bound no loaded machine should pass by accident
 START_SANITY_MAX_S = 30.0  # s, startup_s of a 4-robot `hunt up`, either cache
-POLL_S = 0.005  # s, fast enough to stop the agents before the world is up
+POLL_S = 0.005  # s, fast enough to freeze the agent server before the world is up
 
 
 def hunt(*args: str, env: dict | None = None, timeout_s: float = CLI_TIMEOUT_S) -> subprocess.CompletedProcess:
@@ -83,28 +83,26 @@ def _assert_ends_quickly(up, t_kill: float, phase: str) -> None:
 
 
 def test_the_world_dying_while_robots_join_ends_hunt_up_at_once(procs, run_name):
-    # the agents are stopped before they can join, so the world waits for them
+    # the agent server is frozen as soon as the world exists (the agents are forked only once
+    # the world answers): no robot can come, the world waits for them, and hunt up must not
+    # hang on the frozen server either
     up = _up(procs, run_name, "--duration", "20")
-    stopped: set[int] = set()
-
-    def agents_stopped():
-        kids = descendants_of(up.pid)
-        procs.adopt(kids)
-        for pid in kids:
-            if proc_role(pid) == "agent" and pid not in stopped:
-                os.kill(pid, signal.SIGSTOP)
-                stopped.add(pid)
-        return len(stopped) == 4
-
-    wait_for(agents_stopped, START_TIMEOUT_S, "the 4 agents", poll_s=POLL_S)
     world = _world_of(up, procs)
-    wait_for(lambda: "waiting for 4 robot(s)" in up.stderr(), START_TIMEOUT_S, "the world to wait for robots")
-    time.sleep(0.5)
-    # an agent may have joined before it was stopped, but not all four: the world still waits
-    assert "starting," not in up.stderr(), up.stderr()[-2000:]
-    t_kill = time.monotonic()
-    os.kill(world, signal.SIGKILL)
-    _assert_ends_quickly(up, t_kill, "while waiting for robots to join")
+    servers = [p for p in descendants_of(up.pid) if proc_role(p) == "agent-server"]
+    assert len(servers) == 1
+    os.kill(servers[0], signal.SIGSTOP)
+    try:
+        wait_for(lambda: "waiting for 4 robot(s)" in up.stderr(), START_TIMEOUT_S, "the world to wait for robots")
+        time.sleep(0.5)
+        assert "starting," not in up.stderr(), up.stderr()[-2000:]
+        t_kill = time.monotonic()
+        os.kill(world, signal.SIGKILL)
+        _assert_ends_quickly(up, t_kill, "while waiting for robots to join")
+    finally:
+        try:
+            os.kill(servers[0], signal.SIGCONT)
+        except ProcessLookupError:
+            pass
 
 
 def test_the_world_dying_during_the_run_ends_hunt_up_at_once(procs, run_name):

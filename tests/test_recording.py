@@ -669,7 +669,10 @@ def test_disk_full_ends_the_recorder_with_a_clear_error_and_a_recoverable_file(p
     assert fix.wait(REPORT_TIMEOUT_S) == 0, fix.stderr()
     rep = procs.start("report", "report", g, "--json")
     assert rep.wait(REPORT_TIMEOUT_S) == 0, rep.stderr()
-    assert json_line(rep.stdout())["steps"] == 400
+    with M.open_recording(g) as recovered:  # the report covers the ticks the file holds (issue 11)
+        last_k = max(json.loads(m.data)["k"] for m in recovered.messages() if m.schema == "hunt.Truth")
+    assert 0 < last_k < 400
+    assert json_line(rep.stdout())["steps"] == last_k
 
 
 # ------------------------------------------------------------------------------ bad input

@@ -140,8 +140,8 @@ class AgentServer:
 
         server = forkserver._forkserver
         if server._forkserver_pid is not None:
-            try:
-                os.kill(server._forkserver_pid, signal.SIGTERM)
+            try:  # SIGKILL: it holds nothing worth saving, and a stopped one ends too
+                os.kill(server._forkserver_pid, signal.SIGKILL)
             except ProcessLookupError:
                 pass
             server._stop()

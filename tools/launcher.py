@@ -692,13 +692,24 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
         # the agents start at once (forks): let the world's join queryable be up first
         while collector.clock is None and world.poll() is None and router.poll() is None:
             time.sleep(0.01)
-        for rid in range(sc.run.robots):  # ids as tools.sim gives them
-            agents[rid] = agent(rid)
+        spawn_errors: list[str] = []
+
+        def start_agents() -> None:  # off the loop below: it keeps watching the world meanwhile
+            for rid in range(sc.run.robots):  # ids as tools.sim gives them
+                try:
+                    agents[rid] = agent(rid)
+                except LaunchError as exc:
+                    spawn_errors.append(str(exc))
+                    return
+
+        threading.Thread(target=start_agents, name="start-agents", daemon=True).start()
         schedule = Schedule(sc)
         while world.poll() is None:
             if router.poll() is not None:
                 print("hunt: error: the router exited during the run", file=sys.stderr)
                 break
+            if spawn_errors:
+                raise LaunchError(spawn_errors[0])
             for kind, rid in schedule.due(collector.clock, args.clock):
                 if kind == "join":
                     agents[rid] = agent(rid)
