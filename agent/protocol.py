@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import reprlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -264,8 +265,13 @@ def encode(msg, seq: int = 0, stamp_ns: int = 0) -> bytes:
 # ---------------------------------------------------------------- validation
 
 
+_SHORT = reprlib.Repr()  # the offending value in an error message: a few items of it, never all
+_SHORT.maxlevel, _SHORT.maxlist, _SHORT.maxtuple, _SHORT.maxdict = 2, 6, 6, 4
+_SHORT.maxstring, _SHORT.maxlong, _SHORT.maxother = 60, 40, 60
+
+
 def _fail(path: str, what: str, value) -> ProtocolError:
-    text = repr(value)
+    text = _SHORT.repr(value)  # a flood of 4097-item lists must not cost a full repr each
     if len(text) > 60:
         text = text[:57] + "..."
     return ProtocolError(f"field '{path}': {what}, got {text}")

@@ -22,6 +22,8 @@ from tools.mcap_io import open_recording
 from tests.runtime_helpers import ClockWatch, Procs, alive, client_session, descendants_of, loopback_endpoint, \
     no_traceback, proc_cmdline, proc_role, wait_for
 
+pytestmark = pytest.mark.slow  # every test starts real processes
+
 STOP_AT_S = 30.0  # simulated s
 DEADLINE_S = 0.2  # lockstep wall-clock deadline per tick
 MAX_MISSES = 3

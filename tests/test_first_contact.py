@@ -82,6 +82,7 @@ def _assert_ends_quickly(up, t_kill: float, phase: str) -> None:
     no_traceback(up)
 
 
+@pytest.mark.slow
 def test_the_world_dying_while_robots_join_ends_hunt_up_at_once(procs, run_name):
     # the agent server is frozen as soon as the world exists (the agents are forked only once
     # the world answers): no robot can come, the world waits for them, and hunt up must not
@@ -105,6 +106,7 @@ def test_the_world_dying_while_robots_join_ends_hunt_up_at_once(procs, run_name)
             pass
 
 
+@pytest.mark.slow
 def test_the_world_dying_during_the_run_ends_hunt_up_at_once(procs, run_name):
     up = _up(procs, run_name, "--duration", "60", "--clock", "realtime", "--rate", "4")
     world = _world_of(up, procs)
@@ -115,6 +117,7 @@ def test_the_world_dying_during_the_run_ends_hunt_up_at_once(procs, run_name):
     _assert_ends_quickly(up, t_kill, "during the run (t = ")
 
 
+@pytest.mark.slow
 def test_the_world_dying_after_the_run_ends_hunt_up_at_once(procs, run_name):
     # the world is frozen as soon as it says the run is done (it then lingers 0.2 s), and killed
     up = _up(procs, run_name, "--duration", "5")
@@ -217,6 +220,7 @@ def test_an_unwritable_output_fails_before_the_run(command, flag, tmp_path):
 # ------------------------------------------------------------------ the evaluation window
 
 
+@pytest.mark.slow
 def test_a_run_that_ends_before_its_window_says_so_once():
     r = hunt("sim", "hunt", "--duration", "3", "--json")
     assert r.returncode == 0, r.stderr
@@ -240,6 +244,7 @@ def _startup(cache_dir, run_name: str) -> tuple[float, str]:
     return json.loads(r.stdout)["startup_s"], r.stderr
 
 
+@pytest.mark.slow
 def test_the_first_run_compiles_the_kernels_once_and_later_runs_load_them(tmp_path, run_name):
     cache = tmp_path / "numba-cache"
     cold_s, cold = _startup(cache, run_name + "-cold")
@@ -255,6 +260,7 @@ def test_the_first_run_compiles_the_kernels_once_and_later_runs_load_them(tmp_pa
 # ------------------------------------------------------------------ the console
 
 
+@pytest.mark.slow
 def test_every_leave_is_printed_with_its_cause_and_ctrl_c_prints_what_ran(procs, run_name, tmp_path):
     rec = tmp_path / "run.mcap"
     up = procs.start("up", "up", "hunt", "--run", run_name, "--duration", "120", "--clock", "realtime",

@@ -36,6 +36,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 import zenoh
 
 from agent import protocol as P
@@ -50,6 +51,8 @@ from tests.runtime_helpers import (
     template,
     wait_for,
 )
+
+pytestmark = pytest.mark.slow  # every test starts real processes
 
 SEED = 20260606  # rng of the garbage payloads and of their order
 DURATION_S = 10.0  # simulated; 201 ticks of 0.05 s

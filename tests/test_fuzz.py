@@ -22,6 +22,7 @@ import math
 
 import msgpack
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -42,7 +43,7 @@ MIN_INPUTS = {
 }
 TOTAL_INPUTS = 100_000
 MUTANTS_PER_EXAMPLE = 40  # byte-level mutants of one valid encoding per hypothesis example
-STRUCTURED_PER_EXAMPLE = 20  # numpy-drawn field mutants per drawn mutated message
+STRUCTURED_PER_EXAMPLE = 50  # numpy-drawn field mutants per drawn mutated message (cheap; hypothesis draws are not)
 JSON_MUTANTS_PER_EXAMPLE = 2
 FUZZ_SEED = 20260606  # seed of the numpy generator of the byte-level mutants
 HUGE = P.MAX_ITEMS + 1  # a list longer than the protocol accepts
@@ -214,6 +215,7 @@ def test_random_bytes_raise_only_protocol_error():
     assert n[0] >= MIN_INPUTS["bytes"]
 
 
+@pytest.mark.slow
 def test_msgpack_of_any_shape_raises_only_protocol_error():
     n = [0]
 
@@ -241,10 +243,11 @@ def _structured_mutants(d: dict, rng: np.random.Generator, n: int) -> list[dict]
     return out
 
 
+@pytest.mark.slow
 def test_mutated_valid_messages_raise_only_protocol_error():
     n = [0]
 
-    @fuzz_settings(MIN_INPUTS["mutated"] // (1 + STRUCTURED_PER_EXAMPLE))
+    @fuzz_settings(-(-MIN_INPUTS["mutated"] // (1 + STRUCTURED_PER_EXAMPLE)))  # rounded up
     @given(mutated_wire(), st.integers(0, 2**32 - 1))
     def check(d, seed):
         decode_everywhere(pack(d))
@@ -360,6 +363,7 @@ def _from_json(schema, data) -> None:
     _check_accepted(msg)
 
 
+@pytest.mark.slow
 def test_recording_json_raises_only_protocol_error():
     n = [0]
     specials = [b"", b"null", b"[]", b"NaN", b'{"robot": ' + b"9" * 5000 + b"}", b'{"robot": 1' + b"0" * 30 + b"}",
@@ -403,6 +407,7 @@ def mutated_scenario(draw):
     return d
 
 
+@pytest.mark.slow
 def test_join_reply_scenarios_raise_only_scenario_error():
     """What an agent does with a JoinReply: decode it, then scenario_from_dict its scenario
     (agent/node.py refuses to join on ScenarioError)."""

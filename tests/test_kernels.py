@@ -110,6 +110,7 @@ def test_a_covariance_the_kernel_cannot_factor_falls_back_to_the_reference_path(
         assert not np.isfinite(out[0][0]).all()
 
 
+@pytest.mark.slow
 def test_a_hunt_on_the_compiled_path_equals_the_reference_path(monkeypatch):
     sc = Scenario(run=RunParams(duration_s=120.0, seed=4))
     fast = summarize(run(sc))

@@ -70,6 +70,7 @@ def _cli(*argv: str, timeout: float = UP_TIMEOUT_S) -> dict:
     return json.loads(out.stdout)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["leave", "join"])
 def test_group_reforms_with_real_processes_and_equals_sim(case, tmp_path):
     """`hunt up` ends / starts the agent processes at t = 40 s; lockstep makes it equal the

@@ -201,6 +201,7 @@ def _long_run(stepper, seed: int) -> float:
     return worst
 
 
+@pytest.mark.slow
 def test_rk4_stays_on_constraints_and_euler_drifts():
     rk4 = _long_run(model.rk4_step, seed=1)
     euler = _long_run(model.euler_step, seed=1)

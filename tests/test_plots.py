@@ -256,6 +256,7 @@ def test_escape_force_error_axis_clips_the_start_transient_and_says_so():
     assert lo <= np.nanmin(err) and np.nanmax(err) <= hi  # every sample in view
 
 
+@pytest.mark.slow
 def test_sim_plots_lists_every_file_it_wrote(tmp_path, capsys):
     out = tmp_path / "figs"
     assert cli.main(["sim", "hunt", "--duration", "2", "--plots", str(out), "--json"]) == 0

@@ -136,6 +136,7 @@ def test_radio_keys_round_trip_through_the_join_reply_dict():
     assert sc.radio.partitions == ((40.0, 60.0, (0, 1), (2, 3)),)
 
 
+@pytest.mark.slow
 def test_at_30_percent_loss_the_group_still_encircles():
     for seed in SEEDS:
         s = summarize(run(load_scenario("hunt", sets=["radio.loss=0.3"], seed=seed)))

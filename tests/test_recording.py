@@ -358,6 +358,7 @@ def read_all(path: Path):
         return summary, [(s, c, m) for s, c, m in reader.iter_messages(log_time_order=True)]
 
 
+@pytest.mark.slow
 def test_report_of_the_recording_equals_hunt_up(recorded):
     up, rep = json_line(recorded["up"].stdout()), json_line(recorded["report"].stdout())
     print(f"\n[recorded run] file {recorded['file'].stat().st_size / 1e6:.2f} MB, up wall_s {up['wall_s']:.2f}, "
@@ -372,6 +373,7 @@ def test_report_of_the_recording_equals_hunt_up(recorded):
     no_traceback(recorded["up"], recorded["report"])
 
 
+@pytest.mark.slow
 def test_truth_in_the_file_equals_the_trajectory_bit_for_bit(recorded):
     from tools.report import load_run
 
@@ -384,6 +386,7 @@ def test_truth_in_the_file_equals_the_trajectory_bit_for_bit(recorded):
         assert b[key].tobytes() == a[key].tobytes(), f"{key} of `hunt report --trajectory` differs"
 
 
+@pytest.mark.slow
 def test_every_message_validates_and_every_tick_has_a_scene_with_every_robot(recorded):
     summary, msgs = read_all(recorded["file"])
     official = official_schemas()
@@ -427,6 +430,7 @@ def test_every_message_validates_and_every_tick_has_a_scene_with_every_robot(rec
         assert rec.end_metadata["rejected"] == "0"
 
 
+@pytest.mark.slow
 def test_sequence_and_publish_time_are_the_senders(recorded):
     _, msgs = read_all(recorded["file"])
     seqs: dict[str, list[int]] = defaultdict(list)
@@ -438,6 +442,7 @@ def test_sequence_and_publish_time_are_the_senders(recorded):
         assert s == list(range(s[0], s[0] + len(s))), f"{topic}: not contiguous"
 
 
+@pytest.mark.slow
 def test_plot_writes_the_figures_and_a_gif_from_the_recording(recorded):
     out = recorded["dir"] / "figures"
     group = Procs(recorded["dir"] / "plot")
@@ -502,6 +507,7 @@ def latest_clock(session, run: str):
     return sub, box
 
 
+@pytest.mark.slow
 def test_sigkilled_recorder_loses_at_most_its_open_chunk(procs, run_name):
     ep = loopback_endpoint()
     procs.router(ep)
@@ -564,6 +570,7 @@ def test_sigkilled_recorder_loses_at_most_its_open_chunk(procs, run_name):
     assert "holds truth for" in ok.stderr()  # partial run, said once
 
 
+@pytest.mark.slow
 def test_joins_and_leaves_while_recording_appear_in_the_file_and_the_report(procs, run_name):
     ep = loopback_endpoint()
     procs.router(ep)
@@ -614,6 +621,7 @@ def test_joins_and_leaves_while_recording_appear_in_the_file_and_the_report(proc
     assert leaves.keys() == {1} and leaves[1] >= LEAVE_AT_S
 
 
+@pytest.mark.slow
 def test_recorder_ends_cleanly_on_sigterm_and_reports_a_missing_router(procs, run_name):
     ep = loopback_endpoint()
     procs.router(ep)
@@ -638,6 +646,7 @@ def test_recorder_ends_cleanly_on_sigterm_and_reports_a_missing_router(procs, ru
     no_traceback(rec, nobody)
 
 
+@pytest.mark.slow
 def test_disk_full_ends_the_recorder_with_a_clear_error_and_a_recoverable_file(procs, run_name):
     ep = loopback_endpoint()
     procs.router(ep)

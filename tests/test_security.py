@@ -303,6 +303,7 @@ def test_a_robot_cannot_publish_for_another_robot_or_the_world(sessions, run_nam
         t.undeclare()
 
 
+@pytest.mark.slow
 def test_a_peer_mode_session_cannot_route_around_the_router(sessions, run_name, endpoint):
     world, recorder = sessions("world"), sessions("recorder")
     inbox = Inbox()
@@ -381,6 +382,7 @@ def test_the_pitfall_a_deny_list_lets_a_wide_query_through(tmp_path, run_name):
 # ------------------------------------------------------------------ hunt up with auth on
 
 
+@pytest.mark.slow
 def test_hunt_up_with_access_control_equals_hunt_sim_and_leaves_no_credentials(procs, run_name, tmp_path,
                                                                              monkeypatch):
     common = ["hunt", "--robots", "4", "--duration", "5", "--json"]
