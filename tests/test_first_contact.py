@@ -24,6 +24,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from tests.runtime_helpers import REPO, Procs, descendants_of, loopback_endpoint, no_traceback, proc_role, \
@@ -289,3 +290,19 @@ def test_every_leave_is_printed_with_its_cause_and_ctrl_c_prints_what_ran(procs,
     with open_recording(rec) as recording:  # complete: opens without recovery
         n_truth = sum(1 for m in recording.messages() if m.schema == "hunt.Truth")
     assert n_truth >= steps, (n_truth, steps)
+
+
+@pytest.mark.slow
+def test_forked_agents_equal_agents_started_as_new_interpreters(tmp_path, run_name):
+    """HUNT_AGENT_SERVER=0 starts every agent as its own interpreter (the old way): the same
+    lockstep run, bit for bit (forking changes where an agent comes from, not what it does)."""
+    trajectories = {}
+    for server in ("1", "0"):
+        npz = tmp_path / f"server-{server}.npz"
+        env = {**os.environ, "HUNT_AGENT_SERVER": server}
+        r = hunt("up", "hunt", "--duration", "10", "--no-record", "--run", f"{run_name}-{server}",
+                 "--trajectory", str(npz), env=env, timeout_s=180.0)
+        assert r.returncode == 0, r.stderr[-3000:]
+        trajectories[server] = np.load(npz)
+    for key in ("t", "robots", "target"):
+        assert trajectories["1"][key].tobytes() == trajectories["0"][key].tobytes(), key

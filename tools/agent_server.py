@@ -102,16 +102,32 @@ class AgentProcess:
         self.send_signal(signal.SIGKILL)
 
 
+ENV_AGENT_SERVER = "HUNT_AGENT_SERVER"
+
+
+def agent_server_enabled(env=None) -> bool:
+    """False with HUNT_AGENT_SERVER=0 (or false/no/off): `hunt up` then starts every agent
+    as a new interpreter, as before the server (the baseline of benchmarks/bench_startup.py,
+    and a way out on a platform where forking a warm process misbehaves)."""
+    env = os.environ if env is None else env
+    return env.get(ENV_AGENT_SERVER, "1").strip().lower() not in ("0", "false", "no", "off")
+
+
 class AgentServer:
     """The warm server; `start()` launches it (it preloads while the caller goes on),
-    `spawn()` forks an agent from it."""
+    `spawn()` forks an agent from it. With `enabled` False every method but spawn is a
+    no-op (the launcher spawns the agents itself)."""
 
-    def __init__(self, drop_env: tuple[str, ...] = ()):
+    def __init__(self, drop_env: tuple[str, ...] = (), enabled: bool = True):
+        self.enabled = enabled
         self.ctx = multiprocessing.get_context("forkserver")
-        self.ctx.set_forkserver_preload([PRELOAD])
+        if enabled:
+            self.ctx.set_forkserver_preload([PRELOAD])
         self.drop_env = tuple(drop_env)  # the launcher's credentials never reach an agent
 
     def start(self) -> None:
+        if not self.enabled:
+            return
         from multiprocessing import forkserver
 
         saved = {k: os.environ.get(k) for k in SERVER_ENV}
@@ -136,6 +152,8 @@ class AgentServer:
         """End the server (after its agents) and multiprocessing's resource tracker, and reap
         them: nothing of `hunt up` outlives it. (The two `_stop` methods are the ones
         CPython's own tests use.)"""
+        if not self.enabled:
+            return
         from multiprocessing import forkserver, resource_tracker
 
         server = forkserver._forkserver

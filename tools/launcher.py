@@ -28,7 +28,7 @@ from agent import protocol as P
 from agent.params import Scenario
 from agent.transport import ENV_KEYS, open_session
 from tools.acl import RunCredentials, robot_user
-from tools.agent_server import AgentProcess, AgentServer
+from tools.agent_server import AgentProcess, AgentServer, agent_server_enabled
 from tools.runlog import RunLog
 
 PR_SET_PDEATHSIG = 1
@@ -629,11 +629,14 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
     def cred(user: str) -> dict | None:  # a child's environment: its user and password
         return None if auth is None else auth.env(user)
 
-    server = AgentServer(drop_env=ENV_KEYS)
+    server = AgentServer(drop_env=ENV_KEYS, enabled=agent_server_enabled())
 
-    def agent(rid: int) -> AgentProcess:
+    def agent(rid: int) -> AgentProcess | subprocess.Popen:
+        argv = ["agent", "--connect", listen, "--run", run, "--id", str(rid)]
+        if not server.enabled:  # HUNT_AGENT_SERVER=0: a new interpreter per agent
+            return children.spawn("agent", argv, env=cred(robot_user(rid)))
         try:
-            p = server.spawn(["agent", "--connect", listen, "--run", run, "--id", str(rid)], env=cred(robot_user(rid)))
+            p = server.spawn(argv, env=cred(robot_user(rid)))
         except (OSError, EOFError) as exc:  # the server is gone (killed?)
             raise LaunchError(f"cannot start agent {rid}: the agent server is gone ({exc})") from None
         return children.add("agent", p)
