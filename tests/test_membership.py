@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -63,10 +64,12 @@ def test_group_reforms_in_process(case, seed):
     check_bars(case, s)
 
 
-def _cli(*argv: str, timeout: float = UP_TIMEOUT_S) -> dict:
+def _cli(*argv: str, timeout: float = UP_TIMEOUT_S, stderr: list | None = None) -> dict:
     out = subprocess.run([sys.executable, "-m", "tools", *argv], cwd=ROOT, capture_output=True, text=True,
                          timeout=timeout, stdin=subprocess.DEVNULL)
     assert out.returncode == 0, out.stderr[-3000:]
+    if stderr is not None:
+        stderr.append(out.stderr)
     return json.loads(out.stdout)
 
 
@@ -76,7 +79,9 @@ def test_group_reforms_with_real_processes_and_equals_sim(case, tmp_path):
     """`hunt up` ends / starts the agent processes at t = 40 s; lockstep makes it equal the
     in-process run of the same schedule."""
     common = ["hunt", "--seed", "1", "--duration", "120", "--set", CASES[case], "--set", WINDOW, "--json"]
-    up = _cli("up", *common, "--clock", "lockstep", "--no-record", "--trajectory", str(tmp_path / "up.npz"))
+    err: list[str] = []
+    up = _cli("up", *common, "--clock", "lockstep", "--no-record", "--trajectory", str(tmp_path / "up.npz"),
+              stderr=err)
     ref = _cli("sim", *common, "--trajectory", str(tmp_path / "sim.npz"))
     print(f"\n[membership up] {case}: encirclement {up['encirclement_error']:.3f}, "
           f"gap ratio {up['max_angular_gap_ratio']:.2f}, events {up['membership_events']}, "
@@ -88,3 +93,5 @@ def test_group_reforms_with_real_processes_and_equals_sim(case, tmp_path):
     skip = {"wall_s", "realtime_factor", "clock", "messages", "startup_s", "recording"}
     assert {k: v for k, v in up.items() if k not in skip} == {k: v for k, v in ref.items() if k not in skip}
     assert up["messages"]["rejected"] == 0 and up["messages"]["late"] == 0, up["messages"]
+    if case == "leave":  # printed with its cause, like every leave (issue 11)
+        assert re.search(r"robot \d+ left at t = 40 s: scheduled leave", err[0]), err[0][-3000:]
