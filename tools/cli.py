@@ -307,8 +307,10 @@ def build_parser() -> argparse.ArgumentParser:
     creds.add_argument("--robots", type=int, default=4, metavar="N",
                        help="per-robot users robot-0 .. robot-<N-1> (default: 4)")
     creds.add_argument("--for-compose", action="store_true",
-                       help="files mode 0644 instead of 0600, so the containers' user can read the "
-                       "secret compose mounts into each container; DIR stays 0700 (default: 0600)")
+                       help="files mode 0644 instead of 0600, readable by any container user that "
+                       "gets one mounted; DIR stays 0700. For your own credentials in compose: "
+                       "docker compose -f compose.yaml -f docker/compose.secrets-dir.yaml up copies "
+                       "them into the stack's secret volumes (default: 0600)")
     creds.set_defaults(func=cmd_credentials)
     _recording_parsers(sub)
     return parser
