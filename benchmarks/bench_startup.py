@@ -31,8 +31,9 @@ def startup(robots: int, cache: Path, server: bool, out: Path) -> dict:
     cmd = [sys.executable, "-m", "tools", "up", "hunt", "--robots", str(robots), "--duration", str(DURATION_S),
            "--json", "--record", str(out)]
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
-    if r.returncode != 0:
-        raise SystemExit(f"hunt up failed ({r.returncode}):\n{r.stderr[-3000:]}")
+    if r.returncode != 0:  # e.g. the baseline's 32 cold agents: not all joined within the world's 60 s
+        last = [ln for ln in r.stderr.splitlines() if "error" in ln][-2:]
+        return {"startup_s": None, "late": None, "compile_lines": None, "failed": " / ".join(last)}
     summary = json.loads(r.stdout)
     return {"startup_s": summary["startup_s"], "late": summary["messages"]["late"],
             "compile_lines": sum("compiled the estimator kernels" in ln for ln in r.stderr.splitlines())}
@@ -58,6 +59,9 @@ def main(argv=None) -> int:
                         r = startup(robots, cache, server, tmp / f"run-{n}-{state}.mcap")
                         key = f"N={robots} {state} {mode}"
                         results.setdefault(key, []).append(r)
+                        if r["startup_s"] is None:
+                            print(f"[{rep}] {key}: FAILED: {r['failed']}", file=sys.stderr, flush=True)
+                            continue
                         print(f"[{rep}] {key}: startup {r['startup_s']:.2f} s, late {r['late']}, "
                               f"compile lines {r['compile_lines']}", file=sys.stderr, flush=True)
     table = {}
@@ -66,13 +70,21 @@ def main(argv=None) -> int:
         for state in ("cold", "warm"):
             row = {}
             for mode in ("server", "baseline"):
-                samples = [r["startup_s"] for r in results[f"N={robots} {state} {mode}"]]
-                row[mode] = {"median_s": statistics.median(samples), "samples_s": samples}
-            ratio = row["baseline"]["median_s"] / row["server"]["median_s"]
+                runs = results[f"N={robots} {state} {mode}"]
+                samples = [r["startup_s"] for r in runs if r["startup_s"] is not None]
+                row[mode] = {"median_s": statistics.median(samples) if samples else None, "samples_s": samples,
+                             "failed": sum(r["startup_s"] is None for r in runs)}
+            a, b = row["baseline"]["median_s"], row["server"]["median_s"]
+            ratio = a / b if a is not None and b else None
             table[f"N={robots} {state}"] = {**row, "baseline_over_server": ratio}
-            print(f"  N={robots:>2} {state}: server {row['server']['median_s']:5.2f} s "
-                  f"{[round(x, 2) for x in row['server']['samples_s']]}, baseline {row['baseline']['median_s']:5.2f} s "
-                  f"{[round(x, 2) for x in row['baseline']['samples_s']]}  ({ratio:.1f}x)")
+
+            def fmt(m):
+                med = "  n/a" if row[m]["median_s"] is None else f"{row[m]['median_s']:5.2f}"
+                fail = f", {row[m]['failed']} failed" if row[m]["failed"] else ""
+                return f"{med} s {[round(x, 2) for x in row[m]['samples_s']]}{fail}"
+
+            print(f"  N={robots:>2} {state}: server {fmt('server')}, baseline {fmt('baseline')}"
+                  + (f"  ({ratio:.1f}x)" if ratio else ""))
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": machine(), "startup": table}, indent=2))
     return 0

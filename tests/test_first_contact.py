@@ -39,7 +39,7 @@ START_TIMEOUT_S = 60.0  # s wall, `hunt up` until its world runs
 # issue 11's start-up targets (empty cache <= 8 s, filled <= 3 s on 2 idle cores) are measured
 # by benchmarks/bench_startup.py; here only a bound no loaded machine should pass by accident
 START_SANITY_MAX_S = 30.0  # s, startup_s of a 4-robot `hunt up`, either cache
-POLL_S = 0.005  # s, fast enough to freeze the agent server before the world is up
+POLL_S = 0.005  # s, fast enough to freeze the agent server while it imports
 
 
 def hunt(*args: str, env: dict | None = None, timeout_s: float = CLI_TIMEOUT_S) -> subprocess.CompletedProcess:
@@ -85,14 +85,18 @@ def _assert_ends_quickly(up, t_kill: float, phase: str) -> None:
 
 @pytest.mark.slow
 def test_the_world_dying_while_robots_join_ends_hunt_up_at_once(procs, run_name):
-    # the agent server is frozen as soon as the world exists (the agents are forked only once
-    # the world answers): no robot can come, the world waits for them, and hunt up must not
-    # hang on the frozen server either
+    # the agent server is frozen while it imports (it forks agents only once ready, ~1 s):
+    # no robot can come, the world waits for them, and hunt up must not hang on the frozen
+    # server either
     up = _up(procs, run_name, "--duration", "20")
-    world = _world_of(up, procs)
-    servers = [p for p in descendants_of(up.pid) if proc_role(p) == "agent-server"]
-    assert len(servers) == 1
+
+    def server():
+        found = [p for p in descendants_of(up.pid) if proc_role(p) == "agent-server"]
+        return found[0] if found else None
+
+    servers = [wait_for(server, START_TIMEOUT_S, "the agent server", poll_s=POLL_S)]
     os.kill(servers[0], signal.SIGSTOP)
+    world = _world_of(up, procs)
     try:
         wait_for(lambda: "waiting for 4 robot(s)" in up.stderr(), START_TIMEOUT_S, "the world to wait for robots")
         time.sleep(0.5)

@@ -5,12 +5,14 @@ so no agent pays for them. Says so when it had to compile (a fresh cache)."""
 import gc
 import sys
 
-import agent.node  # noqa: F401  (zenoh is imported; no session is opened before a fork)
-import tools.cli  # noqa: F401
-from agent import kernels
 from tools.agent_server import name_process
 
-name_process(b"hunt-agent-srv")
+name_process(b"hunt-agent-srv")  # first: `ps` shows what this process is while it imports
+
+import agent.node  # noqa: E402,F401  (zenoh is imported; no session is opened before a fork)
+import tools.cli  # noqa: E402,F401
+from agent import kernels  # noqa: E402
+
 if kernels.available():
     _took, _compiled = kernels.prepare()
     if _compiled:

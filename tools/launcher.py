@@ -684,20 +684,26 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
         if recorder is not None and not wait_recorder(session, run, recorder, RECORDER_READY_TIMEOUT_S):
             print(f"hunt: error: the recorder did not get ready (run '{run}', file {record})", file=sys.stderr)
             return 1, None, {}
-        server.wait_ready()  # the world starts once every agent can start at once
-        world = children.spawn(
+        world = children.spawn(  # starts while the agent server may still be compiling
             "world",
             ["world", *scenario_argv(args), "--connect", listen, "--run", run, "--clock", args.clock,
              "--deadline-s", str(args.deadline_s), "--rate", str(args.rate)],
             env=cred("world"),
         )
         agents: dict[int, AgentProcess] = {}  # robot id -> its process
-        # the agents start at once (forks): let the world's join queryable be up first
-        while collector.clock is None and world.poll() is None and router.poll() is None:
-            time.sleep(0.01)
         spawn_errors: list[str] = []
 
         def start_agents() -> None:  # off the loop below: it keeps watching the world meanwhile
+            try:
+                server.wait_ready()  # imports and kernels done: every agent starts at once
+            except (OSError, EOFError) as exc:
+                spawn_errors.append(f"the agent server is gone ({exc})")
+                return
+            # forks start in milliseconds: let the world's join queryable be up first
+            while collector.clock is None and world.poll() is None and router.poll() is None:
+                time.sleep(0.01)
+            if world.poll() is not None or router.poll() is not None:
+                return
             for rid in range(sc.run.robots):  # ids as tools.sim gives them
                 try:
                     agents[rid] = agent(rid)
@@ -722,7 +728,8 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
         wall = time.monotonic() - t_launch
         world_ok = world.returncode == 0
         if world.returncode is not None and not world_ok:
-            print(f"hunt: error: the world died ({exit_text(world.returncode)}) {phase(collector.clock)}; "
+            what = "died" if world.returncode < 0 else "failed"  # killed, or ended with its own error
+            print(f"hunt: error: the world {what} ({exit_text(world.returncode)}) {phase(collector.clock)}; "
                   "ending every process", file=sys.stderr, flush=True)
             children.end_all(grace_s=1.5, first=[p for n, p in children.procs if n != "recorder"])
         else:
