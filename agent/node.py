@@ -215,6 +215,9 @@ class AgentNode:
         self.last_msg = time.monotonic()
         status = EXIT_OK
         gone_at = None  # when the world's token vanished, until decided (see WORLD_GRACE_S)
+        # a clock that does not list this robot means "dropped" only once one has listed it
+        # since its last join: clocks queued while it hung (SIGSTOP) predate the re-join
+        listed = False
         try:
             while not self.stop.is_set():
                 if gone_at is not None and time.monotonic() - gone_at >= WORLD_GRACE_S:
@@ -244,8 +247,10 @@ class AgentNode:
                     if clock.state == "done":
                         log(self.robot, f"run '{run}' is done at t = {clock.t_s:g} s")
                         break
-                    if (clock.state == "running" and self.robot not in clock.robots
-                            and self.last_k >= 0 and clock.k > self.last_k + 1):
+                    if self.robot in clock.robots:
+                        listed = True
+                    elif (listed and clock.state == "running" and self.last_k >= 0
+                            and clock.k > self.last_k + 1):
                         # the world dropped us (missed deadlines: hung, stopped, starved): ask
                         # to come back with the same id and start from fresh filters
                         log(self.robot, f"the world dropped this robot (t = {clock.t_s:g} s, last tick "
@@ -257,6 +262,7 @@ class AgentNode:
                             break
                         with self.lock:
                             self.brain = Brain(sc, self.robot)
+                        listed = False
                         self.rejoins += 1
                         log(self.robot, f"re-joined run '{run}' as robot {self.robot}")
                 elif kind == _WORLD_GONE:

@@ -86,6 +86,57 @@ def test_a_stopped_robot_is_dropped_and_rejoins_after_sigcont(tmp_path):
     assert "re-joined run" in agents[VICTIM].stderr()
 
 
+REJOIN_CYCLES = 20  # issue 17: dropped and back in, with its id, on the first try, 20 times in a row
+
+
+def test_a_dropped_robot_gets_back_in_on_the_first_try_every_time(tmp_path):
+    """SIGSTOP past the deadlines, SIGCONT, REJOIN_CYCLES times: every time the world drops the
+    robot once and takes it back at its first request (clocks queued while it hung must not
+    read as a second drop; issue 17 saw 'id already in use' and the agent leaving)."""
+    run = f"rejoin-{os.getpid()}"
+    with Procs(tmp_path / "procs") as procs:
+        ep = loopback_endpoint()
+        procs.router(ep)
+        session = client_session(ep)
+        try:
+            watch = ClockWatch()
+            sub = session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock)
+            world = procs.start("world", "world", "hunt", "--connect", ep, "--run", run, "--robots", "2",
+                                "--duration", "3600", "--clock", "lockstep", "--deadline-s", str(DEADLINE_S),
+                                "--max-misses", str(MAX_MISSES))
+            agents = {i: procs.start(f"agent{i}", "agent", "--connect", ep, "--run", run, "--id", str(i))
+                      for i in range(2)}
+            watch.wait_until(lambda c: c.state == "running" and c.t_s >= 1.0, RUN_TIMEOUT_S, "the run to start")
+            walls = []
+            for cycle in range(REJOIN_CYCLES):
+                agents[1].signal(signal.SIGSTOP)
+                watch.wait_until(lambda c: c.state == "running" and 1 not in c.robots, DROP_WALL_MAX_S,
+                                 f"robot 1 to be dropped (cycle {cycle})")
+                time.sleep(0.3)  # more clocks queue up while it is stopped
+                agents[1].signal(signal.SIGCONT)
+                t_cont = time.monotonic()
+                watch.wait_until(lambda c: c.state == "running" and 1 in c.robots, REJOIN_WALL_MAX_S,
+                                 f"robot 1 to re-join (cycle {cycle})")
+                walls.append(time.monotonic() - t_cont)
+                time.sleep(0.5)  # it runs a while with its fresh filters
+            assert agents[1].poll() is None and agents[0].poll() is None
+            world.signal(signal.SIGTERM)
+            world.wait(EXIT_TIMEOUT_S)
+            for p in agents.values():
+                p.wait(EXIT_TIMEOUT_S)
+            sub.undeclare()
+        finally:
+            session.close()
+    err = agents[1].stderr()
+    print(f"\n[re-join x{REJOIN_CYCLES}] back {min(walls):.2f}-{max(walls):.2f} s wall after SIGCONT")
+    assert err.count("the world dropped this robot") == REJOIN_CYCLES, err[-3000:]
+    assert err.count("re-joined run") == REJOIN_CYCLES, err[-3000:]
+    assert "did not take this robot back" not in err and "already in use" not in world.stderr(), err[-3000:]
+    assert world.stderr().count("robot 1 left at t = ") == REJOIN_CYCLES
+    assert "robot 0 left" not in world.stderr()
+    no_traceback(world, *agents.values())
+
+
 def test_world_killed_mid_run_everything_ends_and_the_recording_opens(tmp_path):
     rec = tmp_path / "run.mcap"
     up = subprocess.Popen([sys.executable, "-m", "tools", "up", "hunt", "--duration", "600", "--clock", "realtime",

@@ -310,3 +310,20 @@ def test_forked_agents_equal_agents_started_as_new_interpreters(tmp_path, run_na
         trajectories[server] = np.load(npz)
     for key in ("t", "robots", "target"):
         assert trajectories["1"][key].tobytes() == trajectories["0"][key].tobytes(), key
+
+
+@pytest.mark.slow
+def test_a_run_that_lost_every_robot_exits_non_zero_and_says_so(procs, run_name):
+    up = procs.start("up", "up", "hunt", "--run", run_name, "--duration", "12", "--clock", "realtime",
+                     "--rate", "4", "--no-record")
+    wait_for(lambda: "starting," in up.stderr(), START_TIMEOUT_S, "the run to start")
+    kids = descendants_of(up.pid)
+    procs.adopt(kids)
+    for pid in kids:
+        if proc_role(pid) == "agent":
+            os.kill(pid, signal.SIGKILL)
+    rc = up.wait(60.0)
+    err = up.stderr()
+    assert rc == 1, err[-2000:]
+    one_error_line(err, "error: the run lost every robot")
+    assert err.count("liveliness token vanished") == 4, err[-2000:]

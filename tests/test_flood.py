@@ -26,7 +26,9 @@ before it; the world closes tick k, and sends sense k+1 to the agents, only afte
 that release, hence after that garbage. So by the time the world ends (and builds its
 Stats) and the agents see the "done" clock (and build theirs), every garbage message has
 been decoded and counted: world.rejected == garbage on actuate/radio + malformed join
-requests; agent i.rejected == garbage on its sense key + garbage on the clock.
+requests; agent i.rejected == garbage on its sense key + garbage on the clock. (Measured
+exception: on an overloaded machine zenoh loses a few hundredths of a percent of the flood
+on its way to an agent, so the agents' counts are held to TRANSPORT_LOSS_MAX below exact.)
 """
 
 from __future__ import annotations
@@ -71,6 +73,13 @@ QUERY_TIMEOUT_S = 10.0  # s wall, one join query
 RUN_TIMEOUT_S = 240.0  # s wall, the flood and the run
 EXIT_TIMEOUT_S = 20.0  # s wall, a process that should be ending
 WALL_BUDGET_S = 180.0  # s wall for the whole test (measured 10-11 s on 2 shared cores)
+# Messages zenoh itself may lose on the way to an agent when the machine is overloaded (two
+# floods at once on 2 cores): the agent's subscriber callbacks were counted, and in 2 of 12
+# such runs they saw 55 of 70 202 sense and 17 of 30 031 clock messages fewer than were sent,
+# BLOCK and RELIABLE notwithstanding; the count was exact in every run on a machine with one
+# flood. So an agent must reject no more than was sent (no valid message refused) and no
+# fewer than this share below it.
+TRANSPORT_LOSS_MAX = 0.002
 
 
 class Gate:
@@ -246,7 +255,8 @@ def test_agents_and_world_take_100k_malformed_messages(procs, run_name, capsys):
     assert w.rejected == sent_world + join_sent, (
         f"world rejected {w.rejected} != {sent_world} actuate/radio + {join_sent} join garbage")
     for i in AGENTS:
-        assert got[i].rejected == sent_sense[i] + sent_clock, (
-            f"agent {i} rejected {got[i].rejected} != {sent_sense[i]} sense + {sent_clock} clock garbage")
+        flood = sent_sense[i] + sent_clock
+        assert flood * (1 - TRANSPORT_LOSS_MAX) <= got[i].rejected <= flood, (
+            f"agent {i} rejected {got[i].rejected} of {sent_sense[i]} sense + {sent_clock} clock garbage")
         assert got[i].rejected_commands == 0, got[i]
     assert wall < WALL_BUDGET_S, f"the test took {wall:.0f} s wall (budget {WALL_BUDGET_S:g} s)"

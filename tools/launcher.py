@@ -347,6 +347,7 @@ class RunLogBuilder:
         self.ticks: set[int] = set()  # ticks with a truth message
         self.ids: set[int] = set()  # robots of any truth or estimate message
         self.events: dict[int, tuple] = {}  # k -> that tick's membership events
+        self.last_robots: tuple[int, ...] = ()  # the robots of the latest tick seen
         self._beyond: dict[tuple[int, int], list] = {}  # (k, r) -> [(j, p)] with j past the arrays
         self._arrays: dict[str, np.ndarray] = {}
         self._alloc(0)
@@ -392,6 +393,8 @@ class RunLogBuilder:
             a["tau"][k, r] = m.tau[n]
         a["target"][k] = m.target
         a["force"][k] = m.force
+        if k >= max(self.ticks, default=-1):
+            self.last_robots = tuple(m.robots)
         self.ticks.add(k)
         self.events[k] = m.events
 
@@ -758,6 +761,11 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
         if world_ok and missing:
             print(f"hunt: error: {len(missing)} ticks of truth never arrived (first: {missing[0]})",
                   file=sys.stderr)
+            status = 1
+        scheduled_left = sum(1 if e[1] == "join" else -1 for e in sc.schedule.events)
+        if world_ok and built.ticks and not built.last_robots and sc.run.robots + scheduled_left > 0:
+            print(f"hunt: error: the run lost every robot (none was left at its last tick, "
+                  f"t = {max(built.ticks) * sc.run.dt_s:g} s); see the leaves above", file=sys.stderr)
             status = 1
         log = held(built)
         collector.close()
