@@ -289,7 +289,7 @@ def test_every_leave_is_printed_with_its_cause_and_ctrl_c_prints_what_ran(procs,
     assert 0 < steps < 2400, rows
     assert float(rows["duration_s"]) == pytest.approx(steps * 0.05)
     assert rows["recording"].strip() == str(rec)
-    one_error_line(err, f"interrupted at t = ")
+    one_error_line(err, "interrupted at t = ")
     assert f"recording {rec}" in err
     with open_recording(rec) as recording:  # complete: opens without recovery
         n_truth = sum(1 for m in recording.messages() if m.schema == "hunt.Truth")

@@ -510,55 +510,6 @@ def held(builder: RunLogBuilder) -> RunLog | None:
     return builder.build().first(max(builder.ticks) + 1)
 
 
-def scenario_argv(args) -> list[str]:
-    out = [args.scenario]
-    for s in args.sets or ():
-        out += ["--set", s]
-    for flag, value in (("--robots", args.robots), ("--duration", args.duration), ("--seed", args.seed)):
-        if value is not None:
-            out += [flag, str(value)]
-    return out
-
-
-class Interrupted(Exception):
-    pass
-
-
-class LaunchError(Exception):
-    """A part of `hunt up` that cannot start: one line, exit status 1."""
-
-
-def phase(clock: P.Clock | None) -> str:
-    """Where the run was, from the world's latest clock, for a message."""
-    if clock is None or (clock.state == "waiting" and clock.k == 0):
-        return "while waiting for robots to join"
-    if clock.state == "done":
-        return "after the run ended"
-    return f"during the run (t = {clock.t_s:.1f} s)"
-
-
-def held(builder: RunLogBuilder) -> RunLog | None:
-    """The RunLog of the ticks the run got to (a run that ended early reports what it held)."""
-    if not builder.ticks:
-        return None
-    return builder.build().first(max(builder.ticks) + 1)
-
-
-def prepare_kernels() -> None:
-    """Compile (or load) the agents' estimator kernels once before any agent starts, so N
-    agents do not all compile them at once on a fresh machine; one line says which."""
-    from agent import kernels
-
-    if not kernels.available():
-        print(f"hunt up: estimator kernels off ({kernels.why_not()}); the agents run the numpy path",
-              file=sys.stderr, flush=True)
-        return
-    took, compiled = kernels.prepare()
-    if compiled:
-        print(f"hunt up: compiled the estimator kernels in {took:.1f} s (cached for later runs)",
-              file=sys.stderr, flush=True)
-
-
 RECORDER_READY_TIMEOUT_S = 20.0  # s wall, recorder start -> its liveliness token is visible
 RECORDER_QUIET_S = 10.0  # s wall after the run: the recorder normally ends by itself by then
 RECORDER_DRAIN_TIMEOUT_S = 600.0  # s wall, SIGTERM -> the recorder wrote what it had received
