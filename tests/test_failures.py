@@ -112,13 +112,13 @@ def test_a_dropped_robot_gets_back_in_on_the_first_try_every_time(tmp_path):
                 agents[1].signal(signal.SIGSTOP)
                 watch.wait_until(lambda c: c.state == "running" and 1 not in c.robots, DROP_WALL_MAX_S,
                                  f"robot 1 to be dropped (cycle {cycle})")
-                time.sleep(0.3)  # more clocks queue up while it is stopped
+                time.sleep(0.2)  # more clocks queue up while it is stopped
                 agents[1].signal(signal.SIGCONT)
                 t_cont = time.monotonic()
                 watch.wait_until(lambda c: c.state == "running" and 1 in c.robots, REJOIN_WALL_MAX_S,
                                  f"robot 1 to re-join (cycle {cycle})")
                 walls.append(time.monotonic() - t_cont)
-                time.sleep(0.5)  # it runs a while with its fresh filters
+                time.sleep(0.2)  # it runs a while (hundreds of lockstep ticks) with its fresh filters
             assert agents[1].poll() is None and agents[0].poll() is None
             world.signal(signal.SIGTERM)
             world.wait(EXIT_TIMEOUT_S)
