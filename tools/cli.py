@@ -86,7 +86,7 @@ def _output_args(p: argparse.ArgumentParser, plots: bool = True) -> None:
         p.add_argument(
             "--plots",
             metavar="DIR",
-            help="also write the figures into DIR, created if missing (default: no figures)",
+            help="also write the figures into DIR, created if missing, and list them on stderr (default: no figures)",
         )
     p.add_argument(
         "--trajectory",

@@ -59,7 +59,7 @@ BUILTIN_SPECS: dict[str, tuple[str, dict, dict[str, str]]] = {
             "run": {"mode": "cover", "robots": 4},
             "initial": {"robots": [[-14.0, 3.0, 120.0, 0.0, 0.0]]},
         },
-        {"initial.robots": "robot 1 starts at body angle 120 deg, the others by the spawn rule"},
+        {"initial.robots": "robot 0 starts at body angle 120 deg, the others by the spawn rule"},
     ),
 }
 
