@@ -488,7 +488,7 @@ def _warn_window(scenario) -> None:
     w0, w1 = run.window_s
     if run.duration_s >= w1:
         return
-    if run.duration_s < w0:
+    if run.duration_s <= w0:
         what = f"before its evaluation window run.window_s = [{w0:g}, {w1:g}] s: the window metrics will be '-'"
     else:
         what = (f"inside its evaluation window run.window_s = [{w0:g}, {w1:g}] s: the window metrics cover "

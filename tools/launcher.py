@@ -348,6 +348,7 @@ class RunLogBuilder:
         self.ids: set[int] = set()  # robots of any truth or estimate message
         self.events: dict[int, tuple] = {}  # k -> that tick's membership events
         self.last_robots: tuple[int, ...] = ()  # the robots of the latest tick seen
+        self._last_k = -1  # that tick
         self._beyond: dict[tuple[int, int], list] = {}  # (k, r) -> [(j, p)] with j past the arrays
         self._arrays: dict[str, np.ndarray] = {}
         self._alloc(0)
@@ -393,8 +394,8 @@ class RunLogBuilder:
             a["tau"][k, r] = m.tau[n]
         a["target"][k] = m.target
         a["force"][k] = m.force
-        if k >= max(self.ticks, default=-1):
-            self.last_robots = tuple(m.robots)
+        if k >= self._last_k:  # (not max(self.ticks): that is O(ticks) per message)
+            self._last_k, self.last_robots = k, tuple(m.robots)
         self.ticks.add(k)
         self.events[k] = m.events
 
