@@ -21,6 +21,8 @@ from typing import Any
 from agent.scenario import ScenarioError
 from tools.scenario_files import BUILTINS, load_scenario
 
+MAX_ITEMS_ROBOTS = 4096  # agent.protocol.MAX_ITEMS: no message lists more robots than that
+
 PROG = "hunt"
 # summary keys printed first and last; everything else keeps summarize()'s order in between
 FIRST_KEYS = ("scenario", "robots", "seed", "duration_s", "steps", "clock", "window_s")
@@ -293,6 +295,17 @@ def build_parser() -> argparse.ArgumentParser:
                         help="end by itself when run --run is over: status 0 once the world's clock "
                         "said done and every participant (world, recorder, robots) left, 1 if the "
                         "world left before it was done (default: run until SIGTERM)")
+    router.add_argument("--max-robots", type=int, default=None, metavar="N",
+                        help="size bounds: every message of the run may be as large as its largest "
+                        "legitimate message in a run of N robots, times 2 (default: 256; "
+                        "docs/RELIABILITY.md lists the bytes per key family)")
+    router.add_argument("--max-rate", type=float, default=None, metavar="HZ",
+                        help="rate bound: two messages of one session on a robot's actuate or "
+                        "radio key at least 1/HZ apart, what comes sooner is cut (default: 20000, "
+                        "far above the one a tick a robot sends)")
+    router.add_argument("--no-limits", action="store_true",
+                        help="no size or rate bounds (default: bounds on, what they cut is counted "
+                        "and reported on stderr and in the run's log)")
     router.set_defaults(func=cmd_router)
 
     creds = sub.add_parser(
@@ -718,6 +731,12 @@ def cmd_router(args: argparse.Namespace) -> int:
         raise UsageError(str(e)) from None
     if args.exit_after_run and (not args.run or any(c in args.run for c in "*$/?#")):
         raise UsageError(f"--exit-after-run needs the --run NAME it watches, got {args.run!r}")
+    if args.no_limits and (args.max_robots is not None or args.max_rate is not None):
+        raise UsageError("--no-limits cannot be combined with --max-robots or --max-rate")
+    if args.max_robots is not None and not 1 <= args.max_robots <= MAX_ITEMS_ROBOTS:
+        raise UsageError(f"--max-robots must be within 1..{MAX_ITEMS_ROBOTS}, got {args.max_robots}")
+    if args.max_rate is not None:
+        _positive("--max-rate", args.max_rate)
     if args.dictionary is not None:
         from tools.acl import AclError
         from tools.router import auth_settings

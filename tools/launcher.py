@@ -107,6 +107,18 @@ def wait_listening(endpoint: str, timeout_s: float, proc: subprocess.Popen) -> b
     return False
 
 
+def recorder_counts(path: str) -> dict | None:
+    """The recorder's load from the file's end metadata (tools.report.recorder_load)."""
+    from tools import mcap_io as M
+    from tools.report import recorder_load
+
+    try:
+        with M.open_recording(path) as rec:
+            return recorder_load(rec.end_metadata)
+    except Exception:  # a file hunt report cannot read says so itself; the summary goes on
+        return None
+
+
 class Children:
     """Every process the launcher started, ended by PID (never anything else)."""
 
@@ -726,7 +738,9 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
         extra = {
             "wall_s": tick_wall,
             "startup_s": max(0.0, wall - tick_wall),
-            "messages": collector.stats or {"rejected": None, "late": None},
+            "messages": {**(collector.stats or {"rejected": None, "late": None}),
+                         "recorder": recorder_counts(record) if recorder is not None and recorder.returncode == 0
+                         else None},
             "recording": record if recorder is not None and recorder.returncode == 0 else None,
         }
         return status, log, extra

@@ -19,6 +19,7 @@ import threading
 import time
 
 from agent.transport import open_error, open_session
+from tools import limits as L
 from tools.acl import access_control, read_dictionary
 
 
@@ -110,17 +111,30 @@ def main(args) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    extra = auth_settings(args.dictionary, args.run) if args.dictionary else None
+    extra = auth_settings(args.dictionary, args.run) if args.dictionary else {}
+    limits = not getattr(args, "no_limits", False)
+    max_robots = getattr(args, "max_robots", None) or L.MAX_ROBOTS
+    max_hz = getattr(args, "max_rate", None) or L.DEFAULT_MAX_HZ
+    monitor = None
+    if limits:
+        extra.update(L.router_settings(max_robots, max_hz))
+        monitor = L.CutMonitor(max_robots, max_hz)
+        L.RateCutTap(monitor.rate_cut_seen)  # before zenoh starts logging
     try:
         # a router never presents credentials of its own: it does not connect anywhere
-        session = open_session("router", listen=[args.listen], credentials=None, extra=extra)
+        session = open_session("router", listen=[args.listen], credentials=None, extra=extra or None)
     except Exception as exc:  # zenoh raises ZError for a busy or malformed endpoint
         print(f"hunt: error: {open_error(exc, args.listen)}", file=sys.stderr)
         return 2
     scope = f"access control on (run {args.run!r})" if args.dictionary else "no access control"
-    print(f"[router] listening on {args.listen}, {scope}", file=sys.stderr, flush=True)
+    bounds = (f"bounds: sizes for {max_robots} robots, {max_hz:g} Hz per key" if limits else "no size or rate bounds")
+    print(f"[router] listening on {args.listen}, {scope}, {bounds}", file=sys.stderr, flush=True)
+    if monitor is not None:
+        monitor.attach(session)
     status = RunWatch(session, args.run).wait(stop) if getattr(args, "exit_after_run", False) else None
     if status is None:
         stop.wait()
+    if monitor is not None:
+        monitor.close()
     session.close()
     return status or 0
