@@ -6,7 +6,11 @@ Life of the recorder:
   2. subscribe to hunt/<run>/** (truth included) and to the liveliness tokens under it, then
      declare its own token hunt/<run>/recorder/alive: whoever waits for that token (`hunt up`)
      knows that nothing published from then on is missed;
-  3. zenoh callbacks only enqueue (receive time, key, payload); the main thread decodes each
+  3. zenoh callbacks only enqueue (receive time, key, payload), into a bounded backlog (MAX_QUEUE
+     messages, MAX_QUEUE_BYTES): what arrives while it is full is shed and counted per key
+     family (`shed` in the end metadata and the summary line; the world's truth and clock
+     only at twice the bound), so the recorder's lag and memory stay bounded under a flood;
+     the main thread decodes each
      message (protocol.decode: a malformed one is counted and dropped), writes it as JSON on the
      channel of its key and type, and draws the Foxglove scene from each truth message;
   4. ends `grace_s` after the world's Clock says "done" (trailing estimates and stats), or
@@ -32,6 +36,7 @@ from agent import protocol as P
 from agent.params import Scenario
 from agent.transport import has_router, open_error, open_session
 from tools import foxglove as F
+from tools import limits as L
 from tools import mcap_io as M
 
 EXIT_OK = 0
@@ -41,6 +46,9 @@ WORLD_GRACE_S = 1.0  # s after the world's token vanished with the router still 
 GRACE_S = 0.5  # s wall after the run's end, for trailing estimates and stats
 POLL_S = 0.05  # s, longest wait of the main loop for a message
 BATCH = 2000  # messages handled between two checks of the end conditions
+MAX_QUEUE = 10_000  # messages waiting to be written, at most (the lag it allows is MAX_QUEUE over
+# the recorder's write rate: docs/BENCHMARKS.md); beyond it what arrives is shed, counted
+MAX_QUEUE_BYTES = 32 << 20  # and their payload bytes, at most
 SCHEMA_META = {"schema_version": str(P.SCHEMA_VERSION)}
 _DATA, _ALIVE = 0, 1
 
@@ -56,7 +64,8 @@ def log(text: str) -> None:
 
 class Recorder:
     def __init__(self, path: str, run: str, connect: str, scenario: Scenario | None, clock: str | None,
-                 grace_s: float = GRACE_S, flush_interval_s: float = M.FLUSH_INTERVAL_S):
+                 grace_s: float = GRACE_S, flush_interval_s: float = M.FLUSH_INTERVAL_S,
+                 max_queue: int = MAX_QUEUE, max_queue_bytes: int = MAX_QUEUE_BYTES):
         self.path, self.run, self.connect = path, run, connect
         self.scenario, self.clock = scenario, clock
         self.grace_s, self.flush_interval_s = grace_s, flush_interval_s
@@ -69,6 +78,10 @@ class Recorder:
         self.ended_by = ""
         self.world_seen = False
         self.max_backlog = 0  # messages waiting in the inbox, at most
+        self.max_queue, self.max_queue_bytes = max_queue, max_queue_bytes
+        self.shed: Counter = Counter()  # family -> messages not recorded: the backlog was full
+        self._intake_lock = threading.Lock()
+        self._queued = self._queued_bytes = 0  # data messages (and their bytes) in the inbox
         self.max_lag_ns = 0  # receive -> written, at most
         self._fox: dict[str, int] = {}
         self.writer: M.RecordingWriter | None = None
@@ -80,10 +93,23 @@ class Recorder:
             "world_alive": P.key_world(run, "alive"),
             "log": P.key_log(run, ""),
         }
+        self._vital = {self._keys["truth"], self._keys["clock"]}
 
     # ------------------------------------------------------------ callbacks (zenoh threads)
     def _on_sample(self, sample) -> None:
-        self.inbox.put((_DATA, time.time_ns(), str(sample.key_expr), sample.payload.to_bytes()))
+        key = str(sample.key_expr)
+        size = len(sample.payload)
+        with self._intake_lock:
+            # bounded backlog: under overload shed what arrives (counted per family), except the
+            # world's truth and clock (the run's record), which only the hard bound sheds
+            n, nbytes = self._queued, self._queued_bytes
+            if n >= self.max_queue or nbytes + size > self.max_queue_bytes:
+                keep = key in self._vital and n < 2 * self.max_queue and nbytes + size <= 2 * self.max_queue_bytes
+                if not keep:
+                    self.shed[L.family_of(key) or "other"] += 1
+                    return
+            self._queued, self._queued_bytes = n + 1, nbytes + size
+        self.inbox.put((_DATA, time.time_ns(), key, sample.payload.to_bytes()))
 
     def _on_alive(self, sample) -> None:
         alive = sample.kind == zenoh.SampleKind.PUT
@@ -131,6 +157,10 @@ class Recorder:
         lost_router)): lost_router = the token vanished with the router, not with its owner."""
         kind, log_ns, key, payload = item
         self.max_lag_ns = max(self.max_lag_ns, time.time_ns() - log_ns)
+        if kind == _DATA:
+            with self._intake_lock:
+                self._queued -= 1
+                self._queued_bytes -= len(payload)
         if kind == _ALIVE:
             alive, lost_router = payload
             self._write_raw(key, M.LIVELINESS_SCHEMA, None, M.to_json({"alive": alive}), log_ns, log_ns, 0)
@@ -253,6 +283,8 @@ class Recorder:
             "ended_by": self.ended_by,
             "messages": str(self.writer.messages),
             "rejected": str(sum(self.rejected.values())),
+            "shed": str(sum(self.shed.values())),
+            **{f"shed.{k}": str(v) for k, v in sorted(self.shed.items())},
             "max_backlog": str(self.max_backlog),
             "max_lag_s": f"{self.max_lag_ns / 1e9:.3f}",
             "cpu_s": f"{t.user + t.system:.3f}",
@@ -264,9 +296,11 @@ class Recorder:
         size = os.path.getsize(self.path)
         parts = ", ".join(f"{k} {v}" for k, v in sorted(self.counts.items()))
         bad = sum(self.rejected.values())
+        shed = sum(self.shed.values())
+        shed_text = f"shed {shed} ({', '.join(f'{k} {v}' for k, v in sorted(self.shed.items()))})" if shed else "shed 0"
         print(f"hunt record: wrote {self.path} ({size / 1e6:.2f} MB, {self.writer.chunks} chunks): "
-              f"{self.writer.messages} messages ({parts}); rejected {bad}; max backlog {self.max_backlog} "
-              f"messages, {self.max_lag_ns / 1e9:.2f} s; "
+              f"{self.writer.messages} messages ({parts}); rejected {bad}; {shed_text}; max backlog "
+              f"{self.max_backlog} messages, {self.max_lag_ns / 1e9:.2f} s; "
               f"ended: {self.ended_by}", file=sys.stderr, flush=True)
 
 

@@ -49,9 +49,21 @@ def _wanted(run: str, topic: str, schema: str) -> bool:
     return False
 
 
+def recorder_load(end: dict[str, str] | None) -> dict | None:
+    """What the recorder said of its own load in the file's end metadata: messages it shed
+    (its backlog was full) and its largest lag; None without an end record (a cut-short file)."""
+    if not end:
+        return None
+    try:
+        return {"shed": int(end.get("shed", "0")), "max_lag_s": float(end["max_lag_s"])}
+    except (KeyError, ValueError):
+        return None
+
+
 def load_run(path: str) -> RunData:
     """The run held by the recording at `path`. Raises mcap_io.RecordingError (one line)."""
     with M.open_recording(path) as rec:
+        load = recorder_load(rec.end_metadata)
         sc = rec.scenario()
         run = rec.run
         topics = sorted({t for t, s in rec.channels() if _wanted(run, t, s)})
@@ -84,6 +96,7 @@ def load_run(path: str) -> RunData:
                     "latency_ms": {"p50": stats.latency_p50_ms, "p99": stats.latency_p99_ms}}
     else:
         messages = {"rejected": None, "late": None}
+    messages["recorder"] = load
     if stats is not None and math.isfinite(stats.wall_s):
         wall_s = stats.wall_s
     else:  # no final Stats (the world was killed): the span of the truth messages received
