@@ -182,8 +182,8 @@ class Procs:
     def adopt(self, children: dict[int, int]) -> None:
         self.adopted.update(children)
 
-    def router(self, endpoint: str) -> Proc:
-        proc = self.start("router", "router", "--listen", endpoint)
+    def router(self, endpoint: str, *extra: str) -> Proc:
+        proc = self.start("router", "router", "--listen", endpoint, *extra)
         if not wait_listening(endpoint, ROUTER_UP_TIMEOUT_S, proc.popen):
             raise AssertionError(f"hunt router did not come up on {endpoint}: {proc.stderr()}")
         return proc

@@ -232,3 +232,34 @@ def test_a_robot_user_cannot_ask_for_another_id(tmp_path):
     result = hunt("agent", "--id", "2", "--user", "robot-1", "--password-file", str(secret),
                   "--connect", "tcp/127.0.0.1:9")
     assert_one_line_error(result, "--id 2", "'robot-1' may join as robot 1 only")
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--max-robots", "0"], "--max-robots must be within 1..4096"),
+    (["--max-robots", "5000"], "--max-robots must be within 1..4096"),
+    (["--max-rate", "0"], "--max-rate must be > 0"),
+    (["--max-rate", "nan"], "--max-rate must be > 0"),
+    (["--no-limits", "--max-rate", "100"], "--no-limits cannot be combined"),
+])
+def test_router_bounds_options_are_checked(args, needle, capsys):
+    """In-process (no router starts: the options are refused before zenoh is touched)."""
+    assert cli.main(["router", "--listen", "tcp/127.0.0.1:1", *args]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err.startswith("hunt: error: ") and needle in err and len(err.splitlines()) == 1, err
+
+
+def test_router_size_bounds_hold_the_largest_legitimate_messages():
+    """tools/limits.py: every family's bound is above its worst case at max_robots (2x + 1 KiB)
+    and grows with max_robots; the 300 KB list of issue 17's flood is above every put bound."""
+    import msgpack
+
+    from tools import limits as L
+
+    big = len(msgpack.packb(list(range(100_000))))
+    for n in (1, 4, 256):
+        worst, bound = L.worst_case_sizes(n), L.size_limits(n)
+        assert all(bound[f] >= 2 * worst[f] for f in worst), (n, worst, bound)
+        assert L.any_put_limit(bound) < big
+    assert L.size_limits(256)["sense"] > L.size_limits(4)["sense"] > L.size_limits(1)["sense"]
+    assert L.family_of("hunt/r/robot/3/sense") == "sense" and L.family_of("hunt/r/world/stats") == "world-stats"
+    assert L.family_of("hunt/r/log/agent-1") == "log" and L.family_of("other/key") is None

@@ -18,6 +18,9 @@ than protocol.MAX_BYTES. Keys: the world's actuate and radio of the live robots 
 of the unknown ids 99 and "x"; each agent's sense; the clock (both agents decode it); the
 world's join queryable (session.get with a malformed payload).
 
+The router runs with --no-limits: this test counts what the nodes' decoders reject, so every
+garbage message must reach them (tests/test_flood_bounds.py floods through the bounds).
+
 Why every message can be counted exactly: every put uses BLOCK congestion control (the
 transport and the router never drop them), and the test's session reaches the router over
 one link, router to each process over one link, all at the same priority, so messages keep
@@ -134,7 +137,7 @@ def test_agents_and_world_take_100k_malformed_messages(procs, run_name, capsys):
     run = run_name
     rng = np.random.default_rng(SEED)
     ep = loopback_endpoint()
-    router = procs.router(ep)
+    router = procs.router(ep, "--no-limits")  # every garbage message must reach the nodes
     session = client_session(ep)
     try:
         stats = StatsWatch()

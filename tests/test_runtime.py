@@ -95,9 +95,11 @@ ROBOTS_HUNT = 4  # run.robots of the hunt scenario
 
 
 @pytest.fixture
-def endpoint(procs):
+def endpoint(procs, request):
+    """A router on a free port; `@pytest.mark.router_args(...)` passes it options."""
+    mark = request.node.get_closest_marker("router_args")
     ep = loopback_endpoint()
-    procs.router(ep)
+    procs.router(ep, *(mark.args if mark else ()))
     return ep
 
 
@@ -299,6 +301,7 @@ def test_no_robot_subscribes_to_truth(procs, endpoint, session, run_name):
 
 
 @pytest.mark.slow
+@pytest.mark.router_args("--no-limits")  # every garbage message must reach the world and agents
 def test_garbage_is_counted_and_dropped_and_the_run_stays_bit_for_bit(procs, endpoint, session, run_name):
     run, ep = run_name, endpoint
     duration, seed = 20.0, 5

@@ -59,7 +59,8 @@ def creds(tmp_path) -> dict[str, Path]:
 @pytest.fixture
 def endpoint(procs, creds, run_name) -> str:
     ep = loopback_endpoint()
-    proc = procs.start("router", "router", "--listen", ep, "--dictionary", str(creds["users"]), "--run", run_name)
+    proc = procs.start("router", "router", "--listen", ep, "--dictionary", str(creds["users"]), "--run", run_name,
+                        "--no-limits")  # these tests count bursts faster than any robot sends; bounds: test_flood_bounds
     from tools.launcher import wait_listening
 
     assert wait_listening(ep, 15.0, proc.popen), proc.stderr()
