@@ -6,9 +6,10 @@ name per test, every process ended by PID) and check the file against what was s
   * a recorded lockstep run: `hunt report --json` equals `hunt up --json` (but wall_s,
     realtime_factor, startup_s, recording) and the truth in the file equals `--trajectory`
     bit for bit;
-  * every foxglove.* message validates against the official Foxglove schemas (the packaged
-    copies, pinned by their SHA-256), every raw message against its channel's JSON Schema;
-    one SceneUpdate per tick with every live robot;
+  * every message decodes with the protobuf schema the file carries (the official protobuf
+    decoder): the foxglove.* schemas are foxglove-sdk's and have the official Foxglove fields,
+    the hunt.* bodies decode to valid protocol messages; one SceneUpdate per tick with every
+    live robot; every channel's sequence counts up, the log channel's log_time never goes back;
   * a SIGKILLed recorder: `hunt mcap recover` keeps all but the last open chunk (<= 64 KiB);
   * robots joining and leaving while recording appear as new channels and in
     `hunt report`'s membership_events;
@@ -19,7 +20,6 @@ name per test, every process ended by PID) and check the file against what was s
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import math
@@ -52,18 +52,34 @@ from tests.runtime_helpers import (
     wait_for,
 )
 from tools import foxglove as F
+from tools import hunt_pb as HPB
 from tools import mcap_io as M
 from tools.plots import FIGURE_NAMES
 from tools.scenario_files import BUILTINS, load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
-# SHA-256 of the official Foxglove JSON schemas (foxglove-schemas, as published): the packaged
-# copies in tools/foxglove_schemas/ must be these files byte for byte, so the tests validate
-# against the official schemas without reading anything outside the repository.
-OFFICIAL_SCHEMA_SHA256 = {
-    "foxglove.FrameTransforms": "95a598789fd7e5a588448cd527fce6a90830a64613ed0daa514a954f7c597099",
-    "foxglove.Log": "9602ec5df10d88c9da8b73b1979f9eeaa32802de744ba1f7887dfc3a09b4d932",
-    "foxglove.SceneUpdate": "d06db9b671fee79f44bade5853a76e4ac3dce1902b6f619a241c802b7d06d138",
+# fields of the official Foxglove message schemas (docs.foxglove.dev "Message schemas", as
+# published): the schemas the files carry must have these, by name and type
+OFFICIAL_FIELDS = {
+    "foxglove.SceneUpdate": {"deletions": "foxglove.SceneEntityDeletion", "entities": "foxglove.SceneEntity"},
+    "foxglove.SceneEntity": {
+        "timestamp": "google.protobuf.Timestamp", "frame_id": "string", "id": "string",
+        "lifetime": "google.protobuf.Duration", "frame_locked": "bool", "metadata": "foxglove.KeyValuePair",
+        "arrows": "foxglove.ArrowPrimitive", "cubes": "foxglove.CubePrimitive", "spheres": "foxglove.SpherePrimitive",
+        "cylinders": "foxglove.CylinderPrimitive", "lines": "foxglove.LinePrimitive",
+        "triangles": "foxglove.TriangleListPrimitive", "texts": "foxglove.TextPrimitive",
+        "models": "foxglove.ModelPrimitive"},
+    "foxglove.SceneEntityDeletion": {"timestamp": "google.protobuf.Timestamp", "type": "enum", "id": "string"},
+    "foxglove.FrameTransforms": {"transforms": "foxglove.FrameTransform"},
+    "foxglove.FrameTransform": {"timestamp": "google.protobuf.Timestamp", "parent_frame_id": "string",
+                                "child_frame_id": "string", "translation": "foxglove.Vector3",
+                                "rotation": "foxglove.Quaternion"},
+    "foxglove.Log": {"timestamp": "google.protobuf.Timestamp", "level": "enum", "message": "string",
+                     "name": "string", "file": "string", "line": "fixed32"},
+    "foxglove.Pose": {"position": "foxglove.Vector3", "orientation": "foxglove.Quaternion"},
+    "foxglove.Vector3": {"x": "double", "y": "double", "z": "double"},
+    "foxglove.Quaternion": {"x": "double", "y": "double", "z": "double", "w": "double"},
+    "foxglove.Color": {"r": "double", "g": "double", "b": "double", "a": "double"},
 }
 
 RUN_TIMEOUT_S = 90.0  # s wall, one recorded lockstep run of 20 simulated s (~5 s here)
@@ -80,18 +96,59 @@ CLOCK_SKEW_S = 0.1  # s wall: the observer and the recorder stamp one message th
 JOIN_AT_S = 3.0  # s simulated: start the 5th agent (realtime, rate 2)
 LEAVE_AT_S = 8.0  # s simulated: SIGKILL robot 1
 MEMBERSHIP_RUN_S = 16.0
+# schemas whose every message carries its sender's sequence (the others get the channel's count)
+SENDER_SEQUENCED = {"hunt.Sense", "hunt.Actuate", "hunt.Radio", "hunt.Estimate", "hunt.Truth"}
 DISK_LIMIT_KIB = 400  # "disk full" after 400 KiB: a few dozen chunks of a 4-robot run
 
 
-def official_schemas() -> dict[str, dict]:
-    """The official schemas, read from the package once their digests are checked."""
-    out = {}
-    for name, digest in OFFICIAL_SCHEMA_SHA256.items():
-        data = F.schema_data(name)
-        if hashlib.sha256(data).hexdigest() != digest:
-            pytest.fail(f"the packaged schema of {name} is not the official one (SHA-256 differs)")
-        out[name] = json.loads(data)
-    return out
+def field_types(cls) -> dict[str, str]:
+    """name -> type of every field of a protobuf class (message types by full name)."""
+    from google.protobuf.descriptor import FieldDescriptor as FD
+
+    names = {FD.TYPE_DOUBLE: "double", FD.TYPE_FLOAT: "float", FD.TYPE_BOOL: "bool", FD.TYPE_STRING: "string",
+             FD.TYPE_ENUM: "enum", FD.TYPE_FIXED32: "fixed32", FD.TYPE_INT64: "int64", FD.TYPE_UINT32: "uint32"}
+    return {f.name: f.message_type.full_name if f.type == FD.TYPE_MESSAGE else names.get(f.type, str(f.type))
+            for f in cls.DESCRIPTOR.fields}
+
+
+def check_official(schema_name: str, data: bytes) -> dict[str, type]:
+    """The classes of a Foxglove schema as a file carries it, once it is checked to be the
+    foxglove-sdk's and to have the official fields."""
+    assert data == F.schema_data(schema_name), f"{schema_name}: not foxglove-sdk's schema"
+    classes = HPB.message_classes(data)
+    for name, fields in OFFICIAL_FIELDS.items():
+        if name in classes:
+            got = field_types(classes[name])
+            assert {k: got.get(k) for k in fields} == fields, name
+    return classes
+
+
+def no_unknown_fields(msg) -> bool:
+    """True if a decoded protobuf message (and each message inside) has no field its schema lacks."""
+    from google.protobuf import unknown_fields
+
+    if len(unknown_fields.UnknownFieldSet(msg)):
+        return False
+    for fd, value in msg.ListFields():
+        if fd.message_type is not None:
+            items = value if fd.is_repeated else [value]
+            if not all(no_unknown_fields(v) for v in items):
+                return False
+    return True
+
+
+_FOX_CLASSES: dict[str, type] = {}
+
+
+def fox(topic: str, data: bytes):
+    """A Foxglove channel's encoded message, decoded with the official protobuf decoder."""
+    ch = F.CHANNELS[topic]
+    if not _FOX_CLASSES:
+        for c in F.CHANNELS.values():
+            _FOX_CLASSES.update(check_official(c.schema_name, c.schema_data))
+    msg = _FOX_CLASSES[ch.schema_name].FromString(data)
+    assert no_unknown_fields(msg), topic
+    return msg
 
 
 def validator(schema: dict):
@@ -132,7 +189,65 @@ def same(a, b) -> bool:
     return M.message_json(a) == M.message_json(b) and type(a) is type(b)
 
 
+def _f32(v):
+    import struct as _s
+
+    if isinstance(v, float):
+        return _s.unpack("<f", _s.pack("<f", v))[0]
+    if isinstance(v, tuple):
+        return tuple(_f32(x) for x in v)
+    if isinstance(v, Reception):
+        return Reception(v.sender, *(_f32(getattr(v, f)) for f in ("rss", "psi", "theta", "v", "phi", "tau1", "tau2")))
+    return v
+
+
+def as_stored(msg):
+    """The message as a protobuf body holds it: floats of SINGLE_PRECISION types as 32 bits."""
+    import dataclasses as _d
+
+    if type(msg).__name__ not in HPB.SINGLE_PRECISION:
+        return msg
+    return _d.replace(msg, **{f.name: _f32(getattr(msg, f.name)) for f in _d.fields(msg) if f.name not in ("robot", "k")})
+
+
 # ------------------------------------------------------------------------- unit tests
+
+
+@pytest.mark.parametrize("msg", examples(), ids=lambda m: type(m).__name__)
+def test_protobuf_of_every_message_reads_back_exactly_with_the_official_decoder(msg):
+    data = HPB.encode(msg)
+    back = HPB.decode(P.schema_name(msg), data, 5, 123)  # protobuf's decoder, then protocol.decode
+    assert same(back, as_stored(msg))
+    pb = HPB.message_classes(HPB.SCHEMA_DATA)[P.schema_name(msg)].FromString(data)
+    assert no_unknown_fields(pb)
+    assert [f.name for f in pb.DESCRIPTOR.fields] == list(P.to_wire(msg))  # the protocol's fields, in order
+    if type(msg).__name__ in HPB.SINGLE_PRECISION:  # 32-bit floats: within 6e-8 of the value sent
+        for a, b in zip(np.asarray(P._plain(list(P.to_wire(msg).values())[2:]), dtype=object).ravel(),
+                        np.asarray(P._plain(list(P.to_wire(back).values())[2:]), dtype=object).ravel()):
+            if isinstance(a, list):
+                assert np.allclose(np.array(a, float), np.array(b, float), rtol=6e-8, atol=1e-38, equal_nan=True)
+
+
+def test_protobuf_refuses_what_it_cannot_hold_and_damaged_bodies():
+    with pytest.raises(OverflowError):
+        HPB.encode(P.Stats(rejected=2**64, late=0, rejected_commands=0, latency_p50_ms=1.0, latency_p99_ms=1.0,
+                           wall_s=1.0, ticks=1))
+    assert HPB.decode("hunt.Stats", HPB.encode(P.Stats(2**63 - 1, 0, 0, 1.0, 1.0, NAN, 1))).rejected == 2**63 - 1
+    truth = HPB.encode(examples()[6])
+    rng = np.random.default_rng(3)
+    outcomes = {"ok": 0, "refused": 0}
+    for _ in range(300):  # damaged bodies: a clear ProtocolError or a valid message, nothing else
+        b = bytearray(truth)
+        for i in rng.integers(0, len(b), size=int(rng.integers(1, 4))):
+            b[i] = int(rng.integers(0, 256))
+        try:
+            HPB.decode("hunt.Truth", bytes(b[: int(rng.integers(1, len(b) + 1))]))
+            outcomes["ok"] += 1
+        except P.ProtocolError:
+            outcomes["refused"] += 1
+    assert outcomes["refused"] > 100, outcomes
+    with pytest.raises(P.ProtocolError, match="hunt.Nope"):
+        HPB.decode("hunt.Nope", b"")
 
 
 @pytest.mark.parametrize("msg", examples(), ids=lambda m: type(m).__name__)
@@ -178,13 +293,13 @@ def _write(chunk_bytes: int = M.CHUNK_BYTES, n: int = 3000, seed: int = 5, meta=
     buf = io.BytesIO()
     meta = M.recording_metadata("unit", Scenario(), "lockstep", started_ns=1) if meta is None else meta
     w = M.RecordingWriter(buf, meta, chunk_bytes=chunk_bytes)
-    w.schema("hunt.LogLine", M.to_json(M.json_schema(P.LogLine)))
+    w.schema("hunt.LogLine", HPB.SCHEMA_DATA, HPB.ENCODING)
     sent = []
     for i in range(n):
         topic = f"hunt/unit/log/src{i % 3}"
         cid = w.channel(topic, "hunt.LogLine")
         text = "x" * int(rng.integers(0, 3000 if i % 97 else 20000))
-        data = M.message_json(P.LogLine("info", f"src{i % 3}", text[:4096]))
+        data = HPB.encode(P.LogLine("info", f"src{i % 3}", text[:4096]))
         w.message(cid, 1_000 + i, data, publish_time=0 if i % 2 else 500 + i, sequence=i)
         sent.append((topic, 1_000 + i, 0 if i % 2 else 500 + i, i, data))
     w.finish({"ended_by": "unit"})
@@ -199,7 +314,7 @@ def test_writer_keeps_chunks_within_64k_writes_metadata_first_and_reads_back():
     assert s.statistics.message_count == len(sent)
     assert max(c.uncompressed_size for c in s.chunk_indexes) <= M.CHUNK_BYTES
     assert all(c.compression == "zstd" for c in s.chunk_indexes)
-    assert all(c.message_index_offsets for c in s.chunk_indexes)  # full index
+    assert s.chunk_indexes and not any(c.message_index_offsets for c in s.chunk_indexes)  # no message indexes
     first_chunk = min(c.chunk_start_offset for c in s.chunk_indexes)
     meta = {m.name: m.offset for m in s.metadata_indexes}
     assert meta[M.METADATA_NAME] < first_chunk, "the metadata record must precede every chunk"
@@ -270,10 +385,14 @@ def test_read_recording_refuses_bad_input_with_one_line(case):
     assert isinstance(e.value, M.TruncatedRecordingError) == (case == "truncated")
 
 
-def test_packaged_foxglove_schemas_are_the_official_ones():
-    assert set(F.SCHEMA_FILES) == set(OFFICIAL_SCHEMA_SHA256)
-    for name, digest in OFFICIAL_SCHEMA_SHA256.items():
-        assert hashlib.sha256(F.schema_data(name)).hexdigest() == digest, name
+def test_foxglove_channels_carry_the_sdks_protobuf_schemas_with_the_official_fields():
+    assert set(F.CHANNELS) == set(F.TOPICS)
+    seen = set()
+    for topic, ch in F.CHANNELS.items():
+        assert (ch.topic, ch.schema_name, ch.schema_encoding, ch.message_encoding) == (
+            topic, F.TOPICS[topic], "protobuf", "protobuf")
+        seen |= set(check_official(ch.schema_name, ch.schema_data))
+    assert set(OFFICIAL_FIELDS) <= seen
 
 
 def _truth(k: int, robots: tuple[int, ...]) -> P.Truth:
@@ -283,9 +402,7 @@ def _truth(k: int, robots: tuple[int, ...]) -> P.Truth:
                    target=(10.0, 0.1, 5.0, 0.0), force=(0.0, 0.0), events=())
 
 
-def test_foxglove_messages_of_a_scene_validate_and_delete_robots_that_left():
-    schemas = official_schemas()
-    checks = {name: validator(schemas[name]) for name in F.SCHEMA_FILES}
+def test_foxglove_messages_of_a_scene_decode_and_delete_robots_that_left():
     scene = F.SceneBuilder(F.SceneParams.from_scenario(Scenario()))
     msgs = []
     for k in range(30):
@@ -296,18 +413,23 @@ def test_foxglove_messages_of_a_scene_validate_and_delete_robots_that_left():
                                          (NAN,) * 4 if k < 3 else (3.0, 0.0, 4.0, 0.0), (0.0, 0.0)))
         msgs += [(k, t, m) for t, m in scene.on_truth(_truth(k, robots), 1_700_000_000_123_456_789 + k)]
     msgs.append((30, F.TOPIC_LOG, F.log_message(P.LogLine("error", "world", "boom"), 5)))
-    for _, topic, m in msgs:
-        checks[F.TOPICS[topic]].validate(json.loads(M.to_json(m)))
+    msgs = [(k, t, fox(t, m)) for k, t, m in msgs]
+    assert fox(F.TOPIC_LOG, msgs[-1][2].SerializeToString()).level == 4  # ERROR
     per_tick = [m for k, t, m in msgs if t == F.TOPIC_SCENE]
     assert len(per_tick) == 30
-    assert {e["id"] for e in per_tick[12]["entities"]} == {"robot/0", "robot/2", "robot/5", "target"}
-    assert [d["id"] for d in per_tick[12]["deletions"]] == ["robot/1"]
+    assert {e.id for e in per_tick[12].entities} == {"robot/0", "robot/2", "robot/5", "target"}
+    assert [d.id for d in per_tick[12].deletions] == ["robot/1"]
     first_after = next(k for k, t, _ in msgs if t == F.TOPIC_TRAILS and k >= 12)
     trails = next(m for k, t, m in msgs if t == F.TOPIC_TRAILS and k == first_after)
-    assert [d["id"] for d in trails["deletions"]] == ["trail/robot/1"]
-    robot = per_tick[0]["entities"][1]
-    assert robot["cubes"] and robot["arrows"] and robot["texts"][0]["text"] == "1"
-    assert robot["timestamp"] == {"sec": 1_700_000_000, "nsec": 123_456_789}
+    assert [d.id for d in trails.deletions] == ["trail/robot/1"]
+    robot = per_tick[0].entities[1]
+    assert robot.cubes and robot.arrows and robot.texts[0].text == "1"
+    assert (robot.frame_id, robot.frame_locked) == ("robot/1", True)  # moved by /foxglove/tf
+    assert (robot.timestamp.seconds, robot.timestamp.nanos) == (1_700_000_000, 123_456_789)
+    tf = {t.child_frame_id: t for t in next(m for k, t, m in msgs if t == F.TOPIC_TF).transforms}
+    assert set(tf) == {"robot/0", "robot/1", "robot/2", "target"}
+    assert (tf["robot/1"].translation.x, tf["robot/1"].translation.y) == (1.0, -1.0)  # truth's x, y at k = 0
+    assert math.isclose(2 * math.atan2(tf["robot/1"].rotation.z, tf["robot/1"].rotation.w), 0.3, abs_tol=1e-12)
 
 
 def test_default_recording_path_and_no_record():
@@ -387,35 +509,35 @@ def test_truth_in_the_file_equals_the_trajectory_bit_for_bit(recorded):
 
 
 @pytest.mark.slow
-def test_every_message_validates_and_every_tick_has_a_scene_with_every_robot(recorded):
+def test_every_message_decodes_and_every_tick_has_a_scene_with_every_robot(recorded):
     summary, msgs = read_all(recorded["file"])
-    official = official_schemas()
-    checks: dict[str, object] = {}
+    classes: dict[int, dict[str, type]] = {}  # schema id -> the classes of the schema the file carries
     counts: dict[str, int] = defaultdict(int)
-    truth_by_seq: dict[int, tuple[int, ...]] = {}
-    scene_by_seq: dict[int, list[dict]] = defaultdict(list)
+    truth_by_stamp: dict[int, tuple[int, ...]] = {}
+    scene_by_stamp: dict[int, list] = defaultdict(list)
     for schema, channel, m in msgs:
-        if schema.name not in checks:
-            checks[schema.name] = validator(official[schema.name] if schema.name.startswith("foxglove.")
-                                            else json.loads(schema.data))
-            if schema.name.startswith("foxglove."):  # the file carries the official schema
-                assert json.loads(schema.data) == official[schema.name]
-        body = json.loads(m.data)
-        checks[schema.name].validate(body)
+        assert channel.message_encoding == "protobuf" and schema.encoding == "protobuf"
+        if schema.id not in classes:
+            classes[schema.id] = (check_official(schema.name, schema.data) if schema.name.startswith("foxglove.")
+                                  else HPB.message_classes(schema.data))
+        body = classes[schema.id][schema.name].FromString(m.data)  # the official decoder, the file's schema
+        assert no_unknown_fields(body), schema.name
         counts[schema.name] += 1
-        assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+        if schema.name.startswith("hunt.") and schema.name != HPB.LIVELINESS:
+            msg = HPB.decode(schema.name, m.data, m.sequence, m.publish_time, classes[schema.id])
+            assert type(msg).__name__ == schema.name.removeprefix("hunt.")
         if schema.name == "hunt.Truth":
-            truth_by_seq[m.sequence] = tuple(body["robots"])
+            truth_by_stamp[m.publish_time] = tuple(body.robots)
         elif channel.topic == F.TOPIC_SCENE:
-            scene_by_seq[m.sequence].append(body)
+            scene_by_stamp[m.publish_time].append(body)
     print(f"\n[recorded run] {dict(counts)}")
     assert set(counts) >= {"foxglove.SceneUpdate", "foxglove.FrameTransforms", "foxglove.Log", "hunt.Truth",
                            "hunt.Sense", "hunt.Actuate", "hunt.Radio", "hunt.Estimate", "hunt.Clock", "hunt.Stats",
                            "hunt.LogLine"}
-    assert len(truth_by_seq) == 401
-    for seq, robots in truth_by_seq.items():
-        ids = [{e["id"] for e in s["entities"]} for s in scene_by_seq[seq]]
-        assert any({f"robot/{r}" for r in robots} | {"target"} <= i for i in ids), f"tick seq {seq}: {ids}"
+    assert len(truth_by_stamp) == 401
+    for stamp, robots in truth_by_stamp.items():
+        ids = [{e.id for e in s.entities} for s in scene_by_stamp[stamp]]
+        assert any({f"robot/{r}" for r in robots} | {"target"} <= i for i in ids), f"tick stamp {stamp}: {ids}"
     # one channel per key and type; chunks within 64 KiB; metadata
     topics = [(c.topic, c.schema_id) for c in summary.channels.values()]
     assert len(topics) == len(set(topics))
@@ -443,6 +565,26 @@ def test_sequence_and_publish_time_are_the_senders(recorded):
 
 
 @pytest.mark.slow
+def test_every_channel_counts_up_and_the_log_never_goes_back(recorded):
+    """Issue 13's two defects: sequences repeated 0 (liveliness, log lines, the waiting clock,
+    the recorder's notes) and the recorder's notes could go back in log_time in the file."""
+    from mcap.reader import make_reader
+
+    with open(recorded["file"], "rb") as fh:
+        in_file = list(make_reader(fh).iter_messages(log_time_order=False))  # the order of the file
+    seqs: dict[str, list[int]] = defaultdict(list)
+    log_times = []
+    for _, channel, m in in_file:
+        seqs[channel.topic].append(m.sequence)
+        if channel.topic == F.TOPIC_LOG:
+            log_times.append(m.log_time)
+    assert any(t.endswith("/alive") for t in seqs) and F.TOPIC_LOG in seqs
+    for topic, s in seqs.items():
+        assert all(b > a for a, b in zip(s, s[1:])) and s[0] > 0, f"{topic}: {s[:10]}"
+    assert log_times == sorted(log_times) and len(log_times) >= 3
+
+
+@pytest.mark.slow
 def test_plot_writes_the_figures_and_a_gif_from_the_recording(recorded):
     out = recorded["dir"] / "figures"
     group = Procs(recorded["dir"] / "plot")
@@ -460,7 +602,7 @@ def test_plot_writes_the_figures_and_a_gif_from_the_recording(recorded):
 
 
 class Observer:
-    """Every message of a run as the test saw it: (key, seq, receive ns, JSON bytes)."""
+    """Every message of a run as the test saw it: (key, seq, receive ns, payload)."""
 
     def __init__(self):
         self.lock = threading.Lock()
@@ -472,7 +614,7 @@ class Observer:
             self.items.append((str(sample.key_expr), now, sample.payload.to_bytes()))
 
     def decoded(self) -> list[tuple[str, str, int, int, int]]:
-        """(key, schema, seq, receive ns, JSON size) of every valid message."""
+        """(key, schema, seq, receive ns, protobuf size) of every valid message."""
         out = []
         with self.lock:
             items = list(self.items)
@@ -481,7 +623,7 @@ class Observer:
                 msg, seq, _ = P.decode(payload)
             except P.ProtocolError:
                 continue
-            out.append((key, P.schema_name(msg), seq, now, len(M.message_json(msg))))
+            out.append((key, P.schema_name(msg), seq, now, len(HPB.encode(msg))))
         return out
 
 
@@ -546,13 +688,13 @@ def test_sigkilled_recorder_loses_at_most_its_open_chunk(procs, run_name):
     no_traceback(bad, fix)
 
     summary, msgs = read_all(g)
-    assert summary is not None and summary.chunk_indexes and all(c.message_index_offsets for c in summary.chunk_indexes)
+    assert summary is not None and summary.chunk_indexes
     assert max(c.uncompressed_size for c in summary.chunk_indexes) <= M.CHUNK_BYTES
     with M.open_recording(g) as r:  # the metadata survived
         assert r.scenario() == load_scenario("hunt", duration=KILL_RUN_S) and r.run == run_name
-    kept = {(c.topic, s.name, m.sequence) for s, c, m in msgs if s.name.startswith("hunt.") and m.sequence}
+    kept = {(c.topic, s.name, m.sequence) for s, c, m in msgs if s.name in SENDER_SEQUENCED}
     last_ns = max(m.log_time for _, _, m in msgs)
-    sent = [x for x in obs.decoded() if x[2]]  # messages with a sender sequence
+    sent = [x for x in obs.decoded() if x[1] in SENDER_SEQUENCED]  # each with its sender's sequence
     before_kill = [x for x in sent if x[3] <= t_kill]
     assert kept <= {(k, s, q) for k, s, q, _, _ in sent}, "the file holds messages that were never sent"
     missing_early = [x for x in before_kill if x[3] < last_ns - CLOCK_SKEW_S * 1e9 and (x[0], x[1], x[2]) not in kept]
@@ -561,7 +703,7 @@ def test_sigkilled_recorder_loses_at_most_its_open_chunk(procs, run_name):
     in_flight = sum(x[4] for x in before_kill if x[3] > t_kill - IN_FLIGHT_S * 1e9)
     lost_bytes = sum(x[4] for x in lost)
     print(f"\n[recorder SIGKILLed at t >= {KILL_AT_S} s] sent {len(before_kill)} before the kill, recovered "
-          f"{len(kept)}, lost {len(lost)} ({lost_bytes} B JSON), last log_time {(t_kill - last_ns) / 1e6:.0f} ms "
+          f"{len(kept)}, lost {len(lost)} ({lost_bytes} B protobuf), last log_time {(t_kill - last_ns) / 1e6:.0f} ms "
           f"before the kill; {f.stat().st_size} B cut -> {g.stat().st_size} B recovered")
     assert lost_bytes <= M.CHUNK_BYTES + in_flight
     assert t_kill - last_ns <= (M.FLUSH_INTERVAL_S + IN_FLIGHT_S) * 1e9
@@ -608,7 +750,7 @@ def test_joins_and_leaves_while_recording_appear_in_the_file_and_the_report(proc
     assert newcomer in first and first[newcomer] > t0 + int(1e9), "robot 4's channel should appear mid-recording"
     for topic in ("sense", "actuate", "radio", "estimate"):
         assert P.key_robot(run_name, 4, topic) in {c.topic for c in summary.channels.values()}
-    dels = [d["id"] for s, c, m in msgs if c.topic == F.TOPIC_SCENE for d in json.loads(m.data)["deletions"]]
+    dels = [d.id for s, c, m in msgs if c.topic == F.TOPIC_SCENE for d in fox(F.TOPIC_SCENE, m.data).deletions]
     assert dels == ["robot/1"], dels
 
     rep = procs.start("report", "report", f, "--json")
@@ -679,7 +821,7 @@ def test_disk_full_ends_the_recorder_with_a_clear_error_and_a_recoverable_file(p
     rep = procs.start("report", "report", g, "--json")
     assert rep.wait(REPORT_TIMEOUT_S) == 0, rep.stderr()
     with M.open_recording(g) as recovered:  # the report covers the ticks the file holds (issue 11)
-        last_k = max(json.loads(m.data)["k"] for m in recovered.messages() if m.schema == "hunt.Truth")
+        last_k = max(M.decode_message(m).k for m in recovered.messages() if m.schema == "hunt.Truth")
     assert 0 < last_k < 400
     assert json_line(rep.stdout())["steps"] == last_k
 

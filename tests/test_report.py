@@ -18,6 +18,7 @@ import pytest
 from agent import protocol as P
 from tests.test_plots import DT_S, K, circling_log
 from tools import cli
+from tools import hunt_pb as HPB
 from tools import mcap_io as M
 from tools.metrics import summarize
 from tools.plots import FIGURE_NAMES
@@ -62,9 +63,9 @@ def write_recording(path, log, sc) -> None:
         w = M.RecordingWriter(fh, M.recording_metadata(RUN, sc, "lockstep", started_ns=T0_NS),
                               chunk_bytes=CHUNK_BYTES)
         for cls in (P.Truth, P.Estimate, P.Stats):
-            w.schema(f"hunt.{cls.__name__}", M.to_json(M.json_schema(cls)))
+            w.schema(f"hunt.{cls.__name__}", HPB.SCHEMA_DATA, HPB.ENCODING)
         for seq, (topic, schema, ns, msg) in enumerate(_messages(log)):
-            w.message(w.channel(topic, schema), ns, M.message_json(msg), publish_time=ns, sequence=seq)
+            w.message(w.channel(topic, schema), ns, HPB.encode(msg), publish_time=ns, sequence=seq)
         w.finish({"ended_by": "the run is done"})
 
 
@@ -76,7 +77,7 @@ def run_cli(capsys, *argv) -> tuple[int, str, str]:
 
 def truth_ticks(path) -> list[int]:
     with M.open_recording(path) as rec:
-        return sorted(json.loads(m.data)["k"] for m in rec.messages([P.key_world(RUN, "truth")]))
+        return sorted(M.decode_message(m).k for m in rec.messages([P.key_world(RUN, "truth")]))
 
 
 @pytest.fixture(scope="module")

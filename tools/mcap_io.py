@@ -13,13 +13,16 @@ Layout of a recording (one run):
                       OS when the next record would not fit, or FLUSH_INTERVAL_S after its
                       first message, so a killed recorder loses at most its open chunk
     metadata          "huntswarm.end": counts, written by a clean finish only
-    summary           schemas, channels, statistics, chunk, message and metadata indexes
+    summary           schemas, channels, statistics, chunk and metadata indexes (no message
+                      indexes: optional in MCAP, 9 % of a 16-robot file)
 
 Channels: one per (key expression, message type), topic = the zenoh key, message encoding
-"json", schema encoding "jsonschema", schema name = the protocol's `hunt.<Type>`; the JSON is
-`protocol.to_wire(msg)` with NaN written as null. log_time = receive time (ns since the
-epoch), publish_time = the sender's stamp_ns (log_time when the sender put 0), sequence =
-the sender's seq. The Foxglove channels (tools/foxglove.py) use the official schemas.
+and schema encoding "protobuf", schema name = the protocol's `hunt.<Type>`, schema data the
+FileDescriptorSet of tools/hunt_pb.py (format version 2; version 1 files, JSON with JSON
+Schemas, are still read). log_time = receive time (ns since the epoch), publish_time = the
+sender's stamp_ns (log_time when the sender put 0), sequence = the sender's seq, or the
+channel's own count where the sender gives none (tools/recorder.py). The Foxglove channels
+(tools/foxglove.py) carry the official foxglove-sdk protobuf schemas.
 """
 
 from __future__ import annotations
@@ -55,16 +58,20 @@ from agent import protocol as P
 from agent.estimate import Reception
 from agent.params import Scenario
 from agent.scenario import scenario_from_dict, scenario_to_dict
+from tools import hunt_pb as HPB
 
 CHUNK_BYTES = 64 * 1024  # uncompressed records per chunk, at most
+INDEX_TYPES = IndexType.ALL & ~IndexType.MESSAGE  # chunk, attachment, metadata indexes
 FLUSH_INTERVAL_S = 1.0  # a chunk with messages is closed at the latest this long after its first
 FORMAT = "huntswarm-recording"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 1: JSON bodies with JSON Schemas (read still), 2: protobuf
+READ_FORMAT_VERSIONS = ("1", "2")
 METADATA_NAME = "huntswarm"
 END_METADATA_NAME = "huntswarm.end"
 RECOVERED_METADATA_NAME = "huntswarm.recovered"
-MESSAGE_ENCODING = "json"
-SCHEMA_ENCODING = "jsonschema"
+MESSAGE_ENCODING = "protobuf"
+SCHEMA_ENCODING = "protobuf"
+JSON_ENCODING = "json"  # format version 1 (and its schema encoding "jsonschema")
 JSON_SCHEMA_DRAFT = "https://json-schema.org/draft/2020-12/schema"
 LIVELINESS_SCHEMA = "hunt.Liveliness"  # made by the recorder: a liveliness token has no payload
 MAGIC = bytes((137, 77, 67, 65, 80, 48, 13, 10))
@@ -330,8 +337,10 @@ class RecordingWriter:
         self.chunk_bytes = int(chunk_bytes)
         self.flush_interval_s = float(flush_interval_s)
         self._clock = clock
+        # no message indexes (optional in MCAP): at 16 robots they were 9 % of the file, a
+        # reader finds a message through the chunk index and the chunk's own records
         self._w = Writer(stream, chunk_size=self.chunk_bytes, compression=CompressionType.ZSTD,
-                         index_types=IndexType.ALL)
+                         index_types=INDEX_TYPES)
         self._w.start(profile=profile, library=library or _library())
         if metadata is not None:
             self._w.add_metadata(METADATA_NAME, dict(metadata))
@@ -442,6 +451,17 @@ class RawMessage:
     publish_time: int
     sequence: int
     data: bytes
+    encoding: str = MESSAGE_ENCODING  # the channel's message encoding
+
+
+def decode_message(m: RawMessage):
+    """The protocol message of a raw channel's message (protobuf, or JSON in a version-1
+    file), validated by `protocol.decode`. Raises protocol.ProtocolError naming the field."""
+    if m.encoding == JSON_ENCODING:
+        return message_from_json(m.schema, m.data, m.sequence, m.publish_time)
+    if m.encoding != MESSAGE_ENCODING:
+        raise P.ProtocolError(f"field '<message>': message encoding {m.encoding!r} is not protobuf or json")
+    return HPB.decode(m.schema, m.data, m.sequence, m.publish_time)
 
 
 @dataclass
@@ -486,7 +506,7 @@ class Recording:
         try:
             for schema, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
                 yield RawMessage(schema.name if schema is not None else "", channel.topic, message.log_time,
-                                 message.publish_time, message.sequence, message.data)
+                                 message.publish_time, message.sequence, message.data, channel.message_encoding)
         except (McapError, struct.error, EOFError, zstandard.ZstdError) as exc:
             raise TruncatedRecordingError(_truncated_text(self.name, f"a chunk is unreadable: {exc}")) from None
 
@@ -531,10 +551,10 @@ def read_recording(stream: IO[bytes], name: str = "<stream>") -> Recording:
     meta = by_name.get(METADATA_NAME)
     if meta is None or meta.get("format") != FORMAT:
         raise RecordingError(f"{name} is not a huntswarm recording (no '{METADATA_NAME}' metadata of format {FORMAT})")
-    if meta.get("format_version") != str(FORMAT_VERSION):
+    if meta.get("format_version") not in READ_FORMAT_VERSIONS:
         raise RecordingError(
             f"{name} is a recording of format version {meta.get('format_version')!r}; "
-            f"this build (huntswarm {package_version()}) reads version {FORMAT_VERSION}"
+            f"this build (huntswarm {package_version()}) reads versions {', '.join(READ_FORMAT_VERSIONS)}"
         )
     if meta.get("schema_version") != str(P.SCHEMA_VERSION):
         raise RecordingError(

@@ -7,8 +7,9 @@ Life of the recorder:
      declare its own token hunt/<run>/recorder/alive: whoever waits for that token (`hunt up`)
      knows that nothing published from then on is missed;
   3. zenoh callbacks only enqueue (receive time, key, payload); the main thread decodes each
-     message (protocol.decode: a malformed one is counted and dropped), writes it as JSON on the
-     channel of its key and type, and draws the Foxglove scene from each truth message;
+     message (protocol.decode: a malformed one is counted and dropped), writes it as protobuf
+     (tools/hunt_pb.py) on the channel of its key and type, and draws the Foxglove scene from
+     each truth message (tools/foxglove.py; every Foxglove message goes through `_write_fox`);
   4. ends `grace_s` after the world's Clock says "done" (trailing estimates and stats), or
      after the world's liveliness token vanished, or on SIGTERM/SIGINT: then it writes what it
      has received, the end metadata and the summary, and prints the path and counts on stderr.
@@ -21,6 +22,7 @@ from __future__ import annotations
 import os
 import queue
 import signal
+import struct
 import sys
 import threading
 import time
@@ -32,6 +34,7 @@ from agent import protocol as P
 from agent.params import Scenario
 from agent.transport import has_router, open_error, open_session
 from tools import foxglove as F
+from tools import hunt_pb as HPB
 from tools import mcap_io as M
 
 EXIT_OK = 0
@@ -70,7 +73,9 @@ class Recorder:
         self.world_seen = False
         self.max_backlog = 0  # messages waiting in the inbox, at most
         self.max_lag_ns = 0  # receive -> written, at most
-        self._fox: dict[str, int] = {}
+        self._fox: dict[str, int] = {}  # Foxglove topic -> channel id
+        self._seq: dict[int, int] = {}  # channel id -> last MCAP sequence written
+        self._last_log_ns = 0  # log_time of the last message written
         self.writer: M.RecordingWriter | None = None
         self._session = None
         self._world_gone_at: float | None = None  # the world's token vanished then (undecided)
@@ -99,31 +104,49 @@ class Recorder:
         f = open(self.path, "wb")  # noqa: SIM115 - closed in serve()
         meta = M.recording_metadata(self.run, self.scenario, self.clock)
         self.writer = w = M.RecordingWriter(f, meta, flush_interval_s=self.flush_interval_s)
-        for name in F.SCHEMA_FILES:
-            w.schema(name, F.schema_data(name))
-        for topic, name in F.TOPICS.items():
-            self._fox[topic] = w.channel(topic, name)
+        for topic, ch in F.CHANNELS.items():
+            w.schema(ch.schema_name, ch.schema_data, ch.schema_encoding)
+            self._fox[topic] = w.channel(topic, ch.schema_name, encoding=ch.message_encoding)
         # a first message closes the first chunk (the Foxglove schemas) at once
-        self._note(f"recording run '{self.run}' to {self.path}", time.time_ns())
+        self._note(f"recording run '{self.run}' to {self.path}")
         w.flush()
         return f
 
-    def _note(self, text: str, now_ns: int, level: str = "info") -> None:
-        """A log line of the recorder itself, on the Foxglove log channel only."""
-        line = P.LogLine(level, "recorder", text)
-        self.writer.message(self._fox[F.TOPIC_LOG], now_ns, M.to_json(F.log_message(line, now_ns)), now_ns)
-        self.counts[F.LOG] += 1
+    def _sequence(self, cid: int, seq: int) -> int:
+        """The MCAP sequence of the next message on channel `cid`: the sender's seq when it
+        gives one above the channel's last, else the channel's last + 1 (liveliness, log
+        lines, the waiting-phase and final clocks, the recorder's own channels), so every
+        channel counts up."""
+        last = self._seq.get(cid, 0)
+        seq = seq if seq > last else last + 1
+        self._seq[cid] = seq
+        return seq
 
-    def _write_raw(self, key: str, schema: str, cls, data: bytes, log_ns: int, pub_ns: int, seq: int) -> None:
+    def _note(self, text: str, level: str = "info") -> None:
+        """A log line of the recorder itself, on the Foxglove log channel only. Its log_time is
+        that of the last message written (the point of the stream it speaks about: a receive
+        time later than that could precede messages still queued), its publish_time and text
+        timestamp the wall clock now."""
+        now_ns = time.time_ns()
+        log_ns = self._last_log_ns or now_ns
+        self._write_fox(F.TOPIC_LOG, F.log_message(P.LogLine(level, "recorder", text), now_ns), log_ns, now_ns, 0)
+
+    def _write_raw(self, key: str, schema: str, data: bytes, log_ns: int, pub_ns: int, seq: int) -> None:
+        """One message on the raw channel of (key, schema): protobuf, schema hunt_pb's."""
         w = self.writer
         if not w.has_schema(schema):
-            w.schema(schema, M.to_json(M.json_schema(cls) if cls is not None else M.liveliness_schema()))
-        cid = w.channel(key, schema, SCHEMA_META)
-        w.message(cid, log_ns, data, pub_ns, seq)
+            w.schema(schema, HPB.SCHEMA_DATA, HPB.ENCODING)
+        cid = w.channel(key, schema, SCHEMA_META, HPB.ENCODING)
+        w.message(cid, log_ns, data, pub_ns, self._sequence(cid, seq))
+        self._last_log_ns = max(self._last_log_ns, log_ns)
         self.counts[schema] += 1
 
-    def _write_fox(self, topic: str, msg: dict, log_ns: int, pub_ns: int, seq: int) -> None:
-        self.writer.message(self._fox[topic], log_ns, M.to_json(msg), pub_ns, seq)
+    def _write_fox(self, topic: str, data: bytes, log_ns: int, pub_ns: int, seq: int = 0) -> None:
+        """The one way into the file of every Foxglove channel's message: `data` is the encoded
+        message (F.CHANNELS[topic] says how), written as it is."""
+        cid = self._fox[topic]
+        self.writer.message(cid, log_ns, data, pub_ns, self._sequence(cid, seq))
+        self._last_log_ns = max(self._last_log_ns, log_ns)
         self.counts[F.TOPICS[topic]] += 1
 
     def handle(self, item) -> None:
@@ -133,13 +156,13 @@ class Recorder:
         self.max_lag_ns = max(self.max_lag_ns, time.time_ns() - log_ns)
         if kind == _ALIVE:
             alive, lost_router = payload
-            self._write_raw(key, M.LIVELINESS_SCHEMA, None, M.to_json({"alive": alive}), log_ns, log_ns, 0)
+            self._write_raw(key, HPB.LIVELINESS, HPB.encode_liveliness(alive), log_ns, log_ns, 0)
             if key == self._keys["world_alive"]:
                 if alive:
                     self.world_seen = True
                     self._world_gone_at = None
                 elif lost_router:
-                    self._note("lost the router; recording on when it is back", time.time_ns(), "warning")
+                    self._note("lost the router; recording on when it is back", "warning")
                 elif self.world_seen and self._world_gone_at is None:
                     self._world_gone_at = time.monotonic()  # decided in _loop, WORLD_GRACE_S later
             return
@@ -148,18 +171,23 @@ class Recorder:
         except P.ProtocolError:
             self.rejected[key] += 1
             return
+        try:
+            data = HPB.encode(msg)
+        except (OverflowError, ValueError, struct.error):  # valid on the wire, not in protobuf (an int > 64 bits)
+            self.rejected[key] += 1
+            return
         pub_ns = stamp if stamp > 0 else log_ns
-        self._write_raw(key, P.schema_name(msg), type(msg), M.message_json(msg), log_ns, pub_ns, seq)
+        self._write_raw(key, P.schema_name(msg), data, log_ns, pub_ns, seq)
         if isinstance(msg, P.Truth):
             if key == self._keys["truth"]:
                 for topic, fox in self.scene.on_truth(msg, pub_ns):
-                    self._write_fox(topic, fox, log_ns, pub_ns, seq)
+                    self._write_fox(topic, fox, log_ns, pub_ns)
         elif isinstance(msg, P.Estimate):
             if P.robot_from_key(key) == msg.robot:
                 self.scene.on_estimate(msg)
         elif isinstance(msg, P.LogLine):
             if key.startswith(self._keys["log"]):
-                self._write_fox(F.TOPIC_LOG, F.log_message(msg, pub_ns), log_ns, pub_ns, seq)
+                self._write_fox(F.TOPIC_LOG, F.log_message(msg, pub_ns), log_ns, pub_ns)
         elif isinstance(msg, P.Clock) and msg.state == "done" and key == self._keys["clock"]:
             self._end("the run is done")
 
@@ -167,7 +195,7 @@ class Recorder:
         if self.end_at is None:
             self.end_at = time.monotonic() + self.grace_s
             self.ended_by = why
-            self._note(f"{why}; ending in {self.grace_s:g} s", time.time_ns())
+            self._note(f"{why}; ending in {self.grace_s:g} s")
 
     def _drain(self, limit: int | None = None) -> int:
         n = 0
@@ -242,7 +270,7 @@ class Recorder:
                 if has_router(self._session):
                     self._end("the world left the run")
                 else:
-                    self._note("lost the router; recording on when it is back", time.time_ns(), "warning")
+                    self._note("lost the router; recording on when it is back", "warning")
             if self.end_at is not None and time.monotonic() >= self.end_at:
                 return
         self.ended_by = self.ended_by or "stopped by a signal"

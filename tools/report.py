@@ -1,7 +1,7 @@
 """`hunt report`, `hunt plot` and `hunt mcap recover`: everything computed from a recording.
 
-`load_run` rebuilds the Truth, Estimate and Stats messages from the JSON raw channels (each
-validated by protocol.decode, null -> NaN where the protocol allows NaN), the scenario from
+`load_run` rebuilds the Truth, Estimate and Stats messages from the raw channels (protobuf,
+or JSON in a format-1 file; each validated by protocol.decode), the scenario from
 the "huntswarm" metadata, and the RunLog with tools.launcher.RunLogBuilder (one message at a
 time into the arrays), the builder `hunt up` uses: `hunt report` then prints through the
 same code as `hunt sim` and `hunt up` (tools.cli._finish), so a run and its recording give
@@ -62,7 +62,7 @@ def load_run(path: str) -> RunData:
         span_ns: list[int] = []  # [first, last] log_time of a truth message
         for m in rec.messages(topics) if topics else ():
             try:
-                msg = M.message_from_json(m.schema, m.data, m.sequence, m.publish_time)
+                msg = M.decode_message(m)
             except P.ProtocolError as exc:
                 raise M.RecordingError(f"{path}: a message on {m.topic} is not a valid {m.schema}: {exc}") from None
             if isinstance(msg, P.Truth):
