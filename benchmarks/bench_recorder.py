@@ -7,7 +7,7 @@
 2. replay: the raw messages of that recording published again, tick by tick at 20 Hz, by
    this one process to a fresh recorder (the same message mix and rate without N agent
    processes competing with the recorder for the cores);
-3. handler cost: the recorder's per-message work (decode, JSON, Foxglove, MCAP) replayed in
+3. handler cost: the recorder's per-message work (decode, protobuf, Foxglove, MCAP) replayed in
    this process with no network, µs per message.
 Measured for 1 and 2:
   * dropped messages: per key, the senders' sequence numbers in the file must be contiguous
@@ -97,10 +97,10 @@ def analyse(path: Path, duration_s: float) -> dict:
                     per_robot[(rid, kind)] += 1
             if m.schema == "hunt.Truth":
                 truth += 1
-                for r in json.loads(m.data)["robots"]:
+                for r in M.decode_message(m).robots:
                     live_ticks[r] += 1
             if m.schema == "hunt.Stats" and m.topic.endswith("/world/stats"):
-                late = json.loads(m.data)["late"]
+                late = M.decode_message(m).late
         summary = rec.summary()
         end = rec.end_metadata or {}
         sc = rec.scenario()
@@ -118,6 +118,7 @@ def analyse(path: Path, duration_s: float) -> dict:
         "largest_chunk_bytes": max(c.uncompressed_size for c in summary.chunk_indexes),
         "file_bytes": size,
         "mb_per_sim_minute": size / 1e6 / (duration_s / 60.0),
+        "mb_per_robot_minute": size / 1e6 / (duration_s / 60.0) / max(1, len(live_ticks)),
         "truth_ticks": truth,
         "expected_ticks": sc.run.steps + 1,
         "sequence_gaps": gaps,
@@ -132,7 +133,7 @@ def analyse(path: Path, duration_s: float) -> dict:
 
 
 def handler_cost(path: Path, scratch: Path, limit: int = 40_000) -> dict:
-    """CPU time of the recorder's per-message work alone (decode, JSON, Foxglove, MCAP), by
+    """CPU time of the recorder's per-message work alone (decode, protobuf, Foxglove, MCAP), by
     replaying the first `limit` raw messages of the recording through Recorder.handle on one
     core with nothing else running: what the recorder needs when it gets the CPU."""
     from tools.recorder import _DATA, Recorder
@@ -142,7 +143,7 @@ def handler_cost(path: Path, scratch: Path, limit: int = 40_000) -> dict:
         run, sc, clock = rec.run, rec.scenario(), rec.clock
         for m in rec.messages():
             if m.schema.startswith("hunt.") and m.schema != M.LIVELINESS_SCHEMA:
-                msg = M.message_from_json(m.schema, m.data, m.sequence, m.publish_time)
+                msg = M.decode_message(m)
                 items.append((_DATA, m.log_time, m.topic, P.encode(msg, m.sequence, m.publish_time)))
                 if len(items) >= limit:
                     break
@@ -170,7 +171,7 @@ def replay_ticks(path: Path) -> tuple[list[list[tuple[str, bytes]]], str]:
         for m in rec.messages():
             if not m.schema.startswith("hunt.") or m.schema == M.LIVELINESS_SCHEMA:
                 continue
-            msg = M.message_from_json(m.schema, m.data, m.sequence, m.publish_time)
+            msg = M.decode_message(m)
             k = getattr(msg, "k", k)
             ticks.setdefault(k, []).append((m.topic, msg, m.sequence))
     return [ticks[k] for k in sorted(ticks)], run
@@ -227,7 +228,8 @@ def replay(path: Path, robots: int, duration_s: float, tmp: Path) -> dict:
             "recorder_cpu_share_of_one_core": (c1 - c0) / CLK_TCK / (t1 - t0),
             **{k: res[k] for k in ("raw_messages", "dropped", "sequence_gaps", "missing_per_robot_messages",
                                    "recorder_rejected", "recorder_max_backlog", "recorder_max_lag_s",
-                                   "file_bytes", "mb_per_sim_minute", "largest_chunk_bytes")},
+                                   "file_bytes", "mb_per_sim_minute", "mb_per_robot_minute",
+                                   "largest_chunk_bytes")},
         }
     finally:
         if session is not None:

@@ -195,55 +195,84 @@ def _len_field(tag: bytes, body: bytes) -> bytes:
     return tag + _varint(len(body)) + body
 
 
+def _field_writer(kind: int, name: str, number: int, single: bool):
+    """A function value -> bytes for one field (b"" for an empty repeated field)."""
+    fmt = "f" if single else "d"
+    wire = 5 if single else 1  # 32-bit / 64-bit
+    ltag = _BYTES[(number << 3) | 2]  # length-delimited
+    if kind == _FLOAT:
+        scalar, tag = struct.Struct("<B" + fmt), (number << 3) | wire
+        return lambda v: scalar.pack(tag, v)
+    if kind == _INT:
+        vtag = _BYTES[number << 3]
+        return lambda v: vtag + _varint(v)
+    if kind == _BOOL:
+        yes, no = _BYTES[number << 3] + b"\x01", _BYTES[number << 3] + b"\x00"
+        return lambda v: yes if v else no
+    if kind in (_FLOATS, _OPT_FLOATS):
+        size = struct.calcsize(fmt)
+        return lambda v: ltag + _varint(size * len(v)) + struct.pack(f"<{len(v)}{fmt}", *v) if v else b""
+    if kind == _INTS:
+        return lambda v: _len_field(ltag, b"".join(map(_varint, v))) if v else b""
+    if kind == _STR:
+        return lambda v: _len_field(ltag, v.encode())
+    if kind == _JSON:
+        return lambda v: _len_field(ltag, json.dumps(v, allow_nan=False, separators=(",", ":")).encode())
+    if kind == _ROWS:
+        size = struct.calcsize(fmt)
+
+        def rows(v) -> bytes:
+            out = []
+            for row in v:
+                n = size * len(row)
+                inner = b"\x0a" + _varint(n) + struct.pack(f"<{len(row)}{fmt}", *row) if row else b""
+                out.append(ltag + _varint(len(inner)) + inner)
+            return b"".join(out)
+        return rows
+    if kind == _RECEPTIONS:
+        # sender (field 1, varint), then rss, psi, theta, v, phi, tau1, tau2 (fields 2..8)
+        assert len(_RECEPTION_FIELDS) == 8, _RECEPTION_FIELDS
+        tags = [(i << 3) | wire for i in range(2, 9)]
+        tail = struct.Struct("<" + ("B" + fmt) * 7)
+        small = struct.Struct("<BBBB" + ("B" + fmt) * 7)  # the whole record of a sender < 128
+        small_len = 2 + tail.size
+        t2, t3, t4, t5, t6, t7, t8 = tags
+        tag0 = ltag[0]
+
+        def receptions(v) -> bytes:
+            out = []
+            for r in v:
+                if 0 <= r.sender < 128:
+                    out.append(small.pack(tag0, small_len, 0x08, r.sender, t2, r.rss, t3, r.psi, t4, r.theta,
+                                          t5, r.v, t6, r.phi, t7, r.tau1, t8, r.tau2))
+                else:
+                    body = b"\x08" + _varint(r.sender) + tail.pack(t2, r.rss, t3, r.psi, t4, r.theta, t5, r.v,
+                                                                   t6, r.phi, t7, r.tau1, t8, r.tau2)
+                    out.append(ltag + _varint(len(body)) + body)
+            return b"".join(out)
+        return receptions
+    if kind == _EVENTS:
+        head = struct.Struct("<Bd")
+
+        def events(v) -> bytes:
+            return b"".join(_len_field(ltag, head.pack(0x09, t_s) + b"\x10" + _varint(robot)
+                                       + _len_field(b"\x1a", what.encode())) for t_s, robot, what in v)
+        return events
+    raise TypeError(f"no writer for field {name} of kind {kind}")
+
+
 def _compile(type_name: str):
     """A function msg -> bytes for protocol type `type_name`."""
     single = type_name in SINGLE_PRECISION
-    fmt = "f" if single else "d"
-    parts = [(name, kind, number) for number, (name, kind) in enumerate(KINDS[type_name], start=1)]
-    scalar = struct.Struct("<B" + fmt)
-    wire = 5 if single else 1  # 32-bit / 64-bit
-    # Reception fields 2..8 (rss, psi, theta, v, phi, tau1, tau2): tag + value each, one pack
-    t2, t3, t4, t5, t6, t7, t8 = ((i << 3) | wire for i in range(2, 9))
-    rec = struct.Struct("<" + ("B" + fmt) * 7)
-    assert len(_RECEPTION_FIELDS) == 8, _RECEPTION_FIELDS
-    ev_tail = struct.Struct("<Bd")
+    getters = []
+    writers = []
+    for number, (name, kind) in enumerate(KINDS[type_name], start=1):
+        getters.append(name)
+        writers.append(_field_writer(kind, name, number, single))
+    pairs = tuple(zip(getters, writers))
 
     def encode(msg) -> bytes:
-        out = []
-        for name, kind, number in parts:
-            v = getattr(msg, name)
-            if kind == _FLOAT:
-                out.append(scalar.pack((number << 3) | wire, v))
-            elif kind == _INT:
-                out.append(_BYTES[number << 3] + _varint(v))
-            elif kind in (_FLOATS, _OPT_FLOATS):
-                if v:
-                    out.append(_len_field(_BYTES[(number << 3) | 2], struct.pack(f"<{len(v)}{fmt}", *v)))
-            elif kind == _RECEPTIONS:
-                tag = _BYTES[(number << 3) | 2]
-                for r in v:
-                    body = b"\x08" + _varint(r.sender) + rec.pack(t2, r.rss, t3, r.psi, t4, r.theta, t5, r.v,
-                                                                  t6, r.phi, t7, r.tau1, t8, r.tau2)
-                    out.append(tag + _varint(len(body)) + body)
-            elif kind == _ROWS:
-                tag = _BYTES[(number << 3) | 2]
-                for row in v:
-                    inner = _len_field(b"\x0a", struct.pack(f"<{len(row)}{fmt}", *row)) if row else b""
-                    out.append(_len_field(tag, inner))
-            elif kind == _INTS:
-                if v:
-                    out.append(_len_field(_BYTES[(number << 3) | 2], b"".join(map(_varint, v))))
-            elif kind in (_STR, _JSON):
-                text = json.dumps(v, allow_nan=False, separators=(",", ":")) if kind == _JSON else v
-                out.append(_len_field(_BYTES[(number << 3) | 2], text.encode()))
-            elif kind == _BOOL:
-                out.append(_BYTES[number << 3] + (b"\x01" if v else b"\x00"))
-            elif kind == _EVENTS:
-                tag = _BYTES[(number << 3) | 2]
-                for t_s, robot, what in v:
-                    out.append(_len_field(tag, ev_tail.pack(0x09, t_s) + b"\x10" + _varint(robot)
-                                          + _len_field(b"\x1a", what.encode())))
-        return b"".join(out)
+        return b"".join([w(getattr(msg, name)) for name, w in pairs])
 
     return encode
 
