@@ -201,6 +201,18 @@ def _f32(v):
     return v
 
 
+F32_RTOL = 2.0**-24  # relative rounding of a 64-bit float to 32 bits (normal range)
+
+
+def numbers(value) -> list[float]:
+    """Every number of a wire dict / list, flattened, as floats."""
+    if isinstance(value, dict):
+        return [x for v in value.values() for x in numbers(v)]
+    if isinstance(value, (list, tuple)):
+        return [x for v in value for x in numbers(v)]
+    return [float(value)] if isinstance(value, (int, float)) and not isinstance(value, bool) else []
+
+
 def as_stored(msg):
     """The message as a protobuf body holds it: floats of SINGLE_PRECISION types as 32 bits."""
     import dataclasses as _d
@@ -221,11 +233,11 @@ def test_protobuf_of_every_message_reads_back_exactly_with_the_official_decoder(
     pb = HPB.message_classes(HPB.SCHEMA_DATA)[P.schema_name(msg)].FromString(data)
     assert no_unknown_fields(pb)
     assert [f.name for f in pb.DESCRIPTOR.fields] == list(P.to_wire(msg))  # the protocol's fields, in order
-    if type(msg).__name__ in HPB.SINGLE_PRECISION:  # 32-bit floats: within 6e-8 of the value sent
-        for a, b in zip(np.asarray(P._plain(list(P.to_wire(msg).values())[2:]), dtype=object).ravel(),
-                        np.asarray(P._plain(list(P.to_wire(back).values())[2:]), dtype=object).ravel()):
-            if isinstance(a, list):
-                assert np.allclose(np.array(a, float), np.array(b, float), rtol=6e-8, atol=1e-38, equal_nan=True)
+    sent, stored = np.array(numbers(P.to_wire(msg))), np.array(numbers(P.to_wire(back)))
+    if type(msg).__name__ in HPB.SINGLE_PRECISION:  # 32-bit floats: within a relative 2^-24 (6e-8)
+        assert np.allclose(stored, sent, rtol=F32_RTOL, atol=1e-38, equal_nan=True)
+    else:  # every bit
+        assert stored.tobytes() == sent.tobytes()
 
 
 def test_protobuf_refuses_what_it_cannot_hold_and_damaged_bodies():
@@ -326,6 +338,24 @@ def test_writer_keeps_chunks_within_64k_writes_metadata_first_and_reads_back():
     assert rec.clock == "lockstep"
     for key in ("package_version", "git_commit", "seed", "scenario_toml", "schema_version"):
         assert rec.metadata[key], key
+
+
+def test_a_format_1_json_recording_still_reads_back_exactly():
+    """Files of format version 1 (JSON bodies, JSON Schemas) decode as they did."""
+    buf = io.BytesIO()
+    meta = M.recording_metadata("old", Scenario(), "lockstep", started_ns=1)
+    meta["format_version"] = "1"
+    w = M.RecordingWriter(buf, meta)
+    msgs = [m for m in examples() if not isinstance(m, (P.JoinRequest, P.JoinReply))]
+    for i, msg in enumerate(msgs):
+        name = P.schema_name(msg)
+        if not w.has_schema(name):
+            w.schema(name, M.to_json(M.json_schema(type(msg))), "jsonschema")
+        w.message(w.channel(f"hunt/old/{i}", name, None, "json"), 10 + i, M.message_json(msg), 10 + i, i + 1)
+    w.finish({})
+    buf.seek(0)
+    got = [M.decode_message(m) for m in M.read_recording(buf, "old.mcap").messages()]
+    assert len(got) == len(msgs) and all(same(a, b) for a, b in zip(got, msgs))
 
 
 def test_scenario_toml_text_reads_back_as_the_scenario_dict():
