@@ -583,6 +583,23 @@ def test_every_message_decodes_and_every_tick_has_a_scene_with_every_robot(recor
 
 
 @pytest.mark.slow
+def test_foxgloves_own_protobuf_decoder_reads_every_message(recorded):
+    """mcap-protobuf-support (Foxglove's decoder for protobuf MCAP, as its app decodes: from
+    the schema in the file alone) decodes every message of the recording."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    counts: dict[str, int] = defaultdict(int)
+    with open(recorded["file"], "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        total = reader.get_summary().statistics.message_count
+        for schema, _, _, decoded in reader.iter_decoded_messages():
+            assert type(decoded).__name__ == schema.name.rsplit(".", 1)[-1]
+            counts[schema.name] += 1
+    assert sum(counts.values()) == total and counts["foxglove.SceneUpdate"] >= 401 and counts["hunt.Sense"] >= 4 * 401
+
+
+@pytest.mark.slow
 def test_sequence_and_publish_time_are_the_senders(recorded):
     _, msgs = read_all(recorded["file"])
     seqs: dict[str, list[int]] = defaultdict(list)
