@@ -201,6 +201,7 @@ def _f32(v):
     return v
 
 
+MUTANTS_PER_TYPE = 150  # damaged protobuf bodies per message type (~1 s in all)
 F32_RTOL = 2.0**-24  # relative rounding of a 64-bit float to 32 bits (normal range)
 
 
@@ -245,19 +246,22 @@ def test_protobuf_refuses_what_it_cannot_hold_and_damaged_bodies():
         HPB.encode(P.Stats(rejected=2**64, late=0, rejected_commands=0, latency_p50_ms=1.0, latency_p99_ms=1.0,
                            wall_s=1.0, ticks=1))
     assert HPB.decode("hunt.Stats", HPB.encode(P.Stats(2**63 - 1, 0, 0, 1.0, 1.0, NAN, 1))).rejected == 2**63 - 1
-    truth = HPB.encode(examples()[6])
     rng = np.random.default_rng(3)
     outcomes = {"ok": 0, "refused": 0}
-    for _ in range(300):  # damaged bodies: a clear ProtocolError or a valid message, nothing else
-        b = bytearray(truth)
-        for i in rng.integers(0, len(b), size=int(rng.integers(1, 4))):
-            b[i] = int(rng.integers(0, 256))
-        try:
-            HPB.decode("hunt.Truth", bytes(b[: int(rng.integers(1, len(b) + 1))]))
+    for msg in examples():  # damaged bodies: a clear ProtocolError or a valid message, nothing else
+        name, good = P.schema_name(msg), HPB.encode(msg)
+        for i in range(MUTANTS_PER_TYPE):
+            b = bytearray(good) if i % 10 else bytearray(rng.integers(0, 256, size=len(good), dtype=np.uint8))
+            for j in rng.integers(0, len(b), size=int(rng.integers(1, 4))):
+                b[j] = int(rng.integers(0, 256))
+            try:
+                got = HPB.decode(name, bytes(b[: int(rng.integers(0, len(b) + 1))]))
+            except P.ProtocolError:
+                outcomes["refused"] += 1
+                continue
             outcomes["ok"] += 1
-        except P.ProtocolError:
-            outcomes["refused"] += 1
-    assert outcomes["refused"] > 100, outcomes
+            assert same(HPB.decode(name, HPB.encode(got)), got)  # what is accepted re-encodes to itself
+    assert outcomes["refused"] > len(examples()) * MUTANTS_PER_TYPE // 3, outcomes
     with pytest.raises(P.ProtocolError, match="hunt.Nope"):
         HPB.decode("hunt.Nope", b"")
 
