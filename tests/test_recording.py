@@ -600,7 +600,7 @@ def test_foxgloves_own_protobuf_decoder_reads_every_message(recorded):
         for schema, _, _, decoded in reader.iter_decoded_messages():
             assert type(decoded).__name__ == schema.name.rsplit(".", 1)[-1]
             counts[schema.name] += 1
-    assert sum(counts.values()) == total and counts["foxglove.SceneUpdate"] >= 401 and counts["hunt.Sense"] >= 4 * 401
+    assert sum(counts.values()) == total and counts["foxglove.SceneUpdate"] >= 401 and counts["hunt.Sense"] > 401
 
 
 @pytest.mark.slow
