@@ -9,7 +9,8 @@ Life of the recorder:
   3. zenoh callbacks only enqueue (receive time, key, payload), into a bounded backlog (MAX_QUEUE
      messages, MAX_QUEUE_BYTES): what arrives while it is full is shed and counted per key
      family (`shed` in the end metadata and the summary line; the world's truth and clock
-     only at twice the bound), so the recorder's lag and memory stay bounded under a flood;
+     only at twice the bound), and so is a message that waited longer than MAX_AGE_S (not
+     truth or clock), so the recorder's lag and memory stay bounded under a flood;
      the main thread decodes each message (protocol.decode: a malformed one is counted and
      dropped), writes it as protobuf (tools/hunt_pb.py) on the channel of its key and type,
      and draws the Foxglove scene from each truth message (tools/foxglove.py; every Foxglove
@@ -52,6 +53,7 @@ BATCH = 2000  # messages handled between two checks of the end conditions
 MAX_QUEUE = 10_000  # messages waiting to be written, at most (the lag it allows is MAX_QUEUE over
 # the recorder's write rate: docs/BENCHMARKS.md); beyond it what arrives is shed, counted
 MAX_QUEUE_BYTES = 32 << 20  # and their payload bytes, at most
+MAX_AGE_S = 1.0  # s: a message that waited longer is shed instead of written (but truth, clock)
 SCHEMA_META = {"schema_version": str(P.SCHEMA_VERSION)}
 _DATA, _ALIVE = 0, 1
 
@@ -68,7 +70,8 @@ def log(text: str) -> None:
 class Recorder:
     def __init__(self, path: str, run: str, connect: str, scenario: Scenario | None, clock: str | None,
                  grace_s: float = GRACE_S, flush_interval_s: float = M.FLUSH_INTERVAL_S,
-                 max_queue: int = MAX_QUEUE, max_queue_bytes: int = MAX_QUEUE_BYTES):
+                 max_queue: int = MAX_QUEUE, max_queue_bytes: int = MAX_QUEUE_BYTES,
+                 max_age_s: float = MAX_AGE_S):
         self.path, self.run, self.connect = path, run, connect
         self.scenario, self.clock = scenario, clock
         self.grace_s, self.flush_interval_s = grace_s, flush_interval_s
@@ -82,6 +85,7 @@ class Recorder:
         self.world_seen = False
         self.max_backlog = 0  # messages waiting in the inbox, at most
         self.max_queue, self.max_queue_bytes = max_queue, max_queue_bytes
+        self.max_age_ns = int(max_age_s * 1e9)
         self.shed: Counter = Counter()  # family -> messages not recorded: the backlog was full
         self._intake_lock = threading.Lock()
         self._queued = self._queued_bytes = 0  # data messages (and their bytes) in the inbox
@@ -179,11 +183,17 @@ class Recorder:
         """Write one inbox item: (_DATA, receive ns, key, payload) or (_ALIVE, ns, key, (alive,
         lost_router)): lost_router = the token vanished with the router, not with its owner."""
         kind, log_ns, key, payload = item
-        self.max_lag_ns = max(self.max_lag_ns, time.time_ns() - log_ns)
+        lag_ns = time.time_ns() - log_ns
         if kind == _DATA:
             with self._intake_lock:
                 self._queued -= 1
                 self._queued_bytes -= len(payload)
+            if lag_ns > self.max_age_ns and key not in self._vital:
+                # fallen behind: what waited longer than max_age_s is shed, not written late,
+                # so the backlog drains at the cost of a dict update per message
+                self.shed[L.family_of(key) or "other"] += 1
+                return
+        self.max_lag_ns = max(self.max_lag_ns, lag_ns)
         if kind == _ALIVE:
             alive, lost_router = payload
             self._write_raw(key, HPB.LIVELINESS, HPB.encode_liveliness(alive), log_ns, log_ns, 0)
