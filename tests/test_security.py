@@ -152,7 +152,7 @@ def test_dictionary_and_credential_files_are_private(tmp_path):
     paths = write_credentials_dir(tmp_path / "c", credential_users(2))
     assert (os.stat(tmp_path / "c").st_mode & 0o777) == 0o700
     assert all((os.stat(p).st_mode & 0o777) == 0o600 for p in paths.values())
-    assert read_dictionary(paths["users"]) == ["world", "recorder", "launcher", "robot", "robot-0", "robot-1"]
+    assert read_dictionary(paths["users"]) == ["world", "recorder", "launcher", "robot", "router", "robot-0", "robot-1"]
     with pytest.raises(AclError, match="exists"):
         write_credentials_dir(tmp_path / "c", ["world"])
     bad = tmp_path / "bad"

@@ -16,6 +16,9 @@ line) and applies a default-deny ACL built here from the user names alone:
     recorder    nothing but its token recorder/alive      every key and token of the run
     launcher    nothing                                   world/{truth,clock,stats},
                                                           robot/*/estimate, recorder/alive
+    router      everything of the run, both ways: another router of the mesh (its link carries
+                what the clients behind it may send and receive; each router enforces the
+                rules above on its own clients)
 
 All keys are under hunt/<run>/ (`run` = "*": every run of one key chunk). Anything not
 allowed is denied, in both directions (ingress: from the session into the router; egress:
@@ -36,7 +39,15 @@ from pathlib import Path
 from agent.transport import ENV_PASSWORD, ENV_USER, Credentials
 
 ROBOT_ROLE = "robot"
-FIXED_USERS = ("world", "recorder", "launcher", ROBOT_ROLE)
+ROUTER_ROLE = "router"
+FIXED_USERS = ("world", "recorder", "launcher", ROBOT_ROLE, ROUTER_ROLE)
+# The common name of every router certificate `hunt credentials --router` makes (tools/tls.py).
+# A router that connects to another authenticates with usrpwd, which is one-way: the router it
+# reached proves nothing by it. Over TLS the reached router's certificate (signed by the run's
+# CA, checked by the link) names it, so the ACL subject `router` also matches this name.
+ROUTER_CERT_CN = "hunt-router"
+ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
+                "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 _ROBOT_USER = re.compile(r"robot-(0|[1-9][0-9]{0,6})")
 ROBOT_TOPICS_OUT = ("radio", "actuate", "estimate", "stats")
 
@@ -151,6 +162,12 @@ def _launcher_rules(p: str) -> list[dict]:
     ]
 
 
+def _router_rules(p: str) -> list[dict]:
+    """Another router of the mesh: every message of the run in both flows. The clients behind
+    it are held by their own router's ACL (the same dictionary and rules on every router)."""
+    return [_rule("router-all", BOTH, ALL_MESSAGES, [f"{p}/**"])]
+
+
 def access_control(users, run: str = "*") -> dict:
     """The router's `access_control` JSON value for these users and run (default: any run)."""
     if not run or "/" in run or any(c in run for c in "?#$") or (run != "*" and "*" in run):
@@ -162,10 +179,15 @@ def access_control(users, run: str = "*") -> dict:
         if role == ROBOT_ROLE:
             mine = _robot_rules(p, "*" if rid is None else str(rid), user)
         else:
-            mine = {"world": _world_rules, "recorder": _recorder_rules, "launcher": _launcher_rules}[role](p)
+            mine = {"world": _world_rules, "recorder": _recorder_rules, "launcher": _launcher_rules,
+                    ROUTER_ROLE: _router_rules}[role](p)
         rules += mine
         subjects.append({"id": user, "usernames": [user]})
-        policies.append({"id": user, "rules": [r["id"] for r in mine], "subjects": [user]})
+        who = [user]
+        if role == ROUTER_ROLE:  # the router this one connected to: named by its certificate only
+            subjects.append({"id": "router-tls", "cert_common_names": [ROUTER_CERT_CN]})
+            who.append("router-tls")
+        policies.append({"id": user, "rules": [r["id"] for r in mine], "subjects": who})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
@@ -196,7 +218,8 @@ def dictionary_text(passwords: dict[str, str]) -> str:
 
 
 def credential_users(robots: int, per_robot: bool = True) -> list[str]:
-    """world, recorder, launcher, the role-level robot user and robot-0..robot-<N-1>."""
+    """world, recorder, launcher, the role-level robot user, router (for the links between
+    routers of a mesh) and robot-0..robot-<N-1>."""
     return [*FIXED_USERS, *(robot_user(i) for i in range(robots if per_robot else 0))]
 
 
@@ -231,7 +254,7 @@ class RunCredentials:
     def __init__(self, robots: int):
         """Users world, recorder, launcher and robot-0 .. robot-<robots - 1>."""
         self.dir = Path(tempfile.mkdtemp(prefix="hunt-auth-"))  # mode 0700
-        self.passwords = {u: new_password() for u in credential_users(robots) if u != ROBOT_ROLE}
+        self.passwords = {u: new_password() for u in credential_users(robots) if u not in (ROBOT_ROLE, ROUTER_ROLE)}
         self.dictionary = self.dir / "users"
         _write_private(self.dictionary, dictionary_text(self.passwords))
 

@@ -277,18 +277,43 @@ def build_parser() -> argparse.ArgumentParser:
     router = sub.add_parser(
         "router",
         help="a zenoh router (a Python session in router mode; no zenohd needed)",
-        description="Run a zenoh router listening on ENDPOINT until SIGTERM or Ctrl-C.",
+        description="Run a zenoh router listening on ENDPOINT until SIGTERM or Ctrl-C. With --connect "
+        "it also links to other routers (a mesh of hosts; README \"Several machines\"), retrying while "
+        "one is away. With --dictionary, every router of the mesh takes the same dictionary and "
+        "--run, links between routers are tls/ with certificates of `hunt credentials --router`, "
+        "and the connecting router presents --user router --password-file FILE.",
     )
-    router.add_argument("--listen", metavar="ENDPOINT", default="tcp/127.0.0.1:7447",
-                        help="endpoint to listen on (default: tcp/127.0.0.1:7447)")
+    router.add_argument("--listen", metavar="ENDPOINT", action="append",
+                        help="endpoint to listen on, tcp/HOST:PORT or tls/HOST:PORT (needs --tls-*); "
+                        "repeatable, e.g. tcp/127.0.0.1:7447 for the host's own processes and "
+                        "tls/ADDRESS:7448 for the other routers (default: tcp/127.0.0.1:7447)")
+    router.add_argument("--connect", metavar="ENDPOINT", action="append", default=[],
+                        help="another router to link to, tls/HOST:PORT (a tcp/ endpoint of another "
+                        "host needs --insecure); repeatable; retried while it is away (default: none)")
     router.add_argument("--dictionary", metavar="FILE",
                         help="usrpwd dictionary, one user:password per line (users world, recorder, "
-                        "launcher, robot, robot-<id>): refuse sessions without valid credentials and "
-                        "enforce the default-deny ACL of docs/SECURITY.md (default: no "
+                        "launcher, robot, robot-<id>, router): refuse sessions without valid credentials "
+                        "and enforce the default-deny ACL of docs/SECURITY.md (default: no "
                         "authentication, no access control)")
     router.add_argument("--run", metavar="NAME", default="*",
                         help="with --dictionary: the run the ACL admits, keys hunt/NAME/** "
                         "(default: '*', every run)")
+    router.add_argument("--user", metavar="NAME",
+                        help="with --connect and --dictionary: the user this router presents to the "
+                        "routers it links to; must be 'router' (default: $HUNT_ZENOH_USER)")
+    router.add_argument("--password-file", metavar="FILE",
+                        help="file whose first line is that user's password (default: "
+                        "$HUNT_ZENOH_PASSWORD, else the file $HUNT_ZENOH_PASSWORD_FILE)")
+    router.add_argument("--tls-ca", metavar="FILE",
+                        help="for tls/ endpoints: the run's CA certificate (DIR/tls/ca.pem of hunt "
+                        "credentials); the only CA this router trusts")
+    router.add_argument("--tls-cert", metavar="FILE",
+                        help="for tls/ endpoints: this router's certificate (DIR/tls/NAME.pem), shown "
+                        "when listening and when connecting (mutual TLS)")
+    router.add_argument("--tls-key", metavar="FILE", help="for tls/ endpoints: its private key (DIR/tls/NAME.key)")
+    router.add_argument("--insecure", action="store_true",
+                        help="allow a --connect tcp/ link to another host: passwords and data cross "
+                        "the network in clear (default: refused; use tls/)")
     router.add_argument("--exit-after-run", action="store_true",
                         help="end by itself when run --run is over: status 0 once the world's clock "
                         "said done and every participant (world, recorder, robots) left, 1 if the "
@@ -300,9 +325,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="make random credentials for a router with access control (compose, several shells)",
         description="Create DIR (mode 0700) with the router's dictionary DIR/users and one "
         "password file per user, DIR/world, DIR/recorder, DIR/launcher, DIR/robot (role-level: "
-        "any robot id) and DIR/robot-0 .. DIR/robot-<N-1>, all mode 0600. Then: hunt router "
+        "any robot id), DIR/router (links between routers) and DIR/robot-0 .. DIR/robot-<N-1>, all "
+        "mode 0600; with --router, also DIR/tls/: a CA made for these credentials (its key is "
+        "deleted once it signed) and one certificate per router. Then: hunt router "
         "--dictionary DIR/users; hunt agent --id 0 --user robot-0 --password-file DIR/robot-0.",
     )
+    creds.add_argument("--router", metavar="NAME=HOST[,HOST...]", action="append", default=[],
+                       help="also make router NAME's TLS certificate, valid for the HOSTs (IP addresses "
+                       "or names) the other routers connect to: DIR/tls/NAME.pem and NAME.key, and "
+                       "DIR/tls/ca.pem; repeatable (needs the openssl command; default: no TLS)")
     creds.add_argument("dir", metavar="DIR", help="the directory to create (must not exist)")
     creds.add_argument("--robots", type=int, default=4, metavar="N",
                        help="per-robot users robot-0 .. robot-<N-1> (default: 4)")
@@ -708,24 +739,73 @@ def cmd_mcap_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # a host name: another host, as far as we can tell
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     from tools.launcher import endpoint_address
-    from tools.router import main as router_main
 
-    try:
-        endpoint_address(args.listen)
-    except ValueError as e:
-        raise UsageError(str(e)) from None
+    args.listen = args.listen or ["tcp/127.0.0.1:7447"]
+    tls_files = (args.tls_ca, args.tls_cert, args.tls_key)
+    if any(tls_files) and not all(tls_files):
+        raise UsageError("--tls-ca, --tls-cert and --tls-key go together")
+    for ep in [*args.listen, *args.connect]:
+        try:
+            endpoint_address(ep, ("tcp", "tls"))
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        if ep.startswith("tls/") and not args.tls_cert:
+            raise UsageError(f"{ep}: a tls/ endpoint needs --tls-ca, --tls-cert and --tls-key "
+                             "(hunt credentials DIR --router NAME=HOST makes them)")
+    for f in (f for f in tls_files if f):
+        if not os.path.isfile(f):
+            raise UsageError(f"cannot read the TLS file {f}")
+    for ep in args.connect:
+        host, _ = endpoint_address(ep, ("tcp", "tls"))
+        if ep.startswith("tcp/") and not _is_loopback(host) and not args.insecure:
+            raise UsageError(f"--connect {ep}: a plain tcp/ link to another host carries passwords and "
+                             "truth in clear; use tls/HOST:PORT (hunt credentials --router) or pass --insecure")
+        if ep.startswith("tcp/") and args.dictionary is not None:
+            raise UsageError(f"--connect {ep} with --dictionary: a router cannot tell who answers a tcp/ "
+                             "link (usrpwd authenticates the connecting side only), so its ACL would deny "
+                             "everything from it; link routers with tls/ endpoints")
     if args.exit_after_run and (not args.run or any(c in args.run for c in "*$/?#")):
         raise UsageError(f"--exit-after-run needs the --run NAME it watches, got {args.run!r}")
+    args.router_credentials = None
     if args.dictionary is not None:
-        from tools.acl import AclError
+        from tools.acl import ROUTER_ROLE, AclError
         from tools.router import auth_settings
 
         try:
             auth_settings(args.dictionary, args.run)
         except AclError as e:
             raise UsageError(str(e)) from None
+        if args.connect:
+            from agent.transport import CredentialsError, credentials_from_env
+
+            _apply_credentials(args)
+            try:
+                creds = credentials_from_env()
+            except CredentialsError as e:
+                raise UsageError(str(e)) from None
+            if creds is None or creds.user != ROUTER_ROLE:
+                raise UsageError("--connect with --dictionary: the other routers refuse a router without "
+                                 f"credentials; pass --user {ROUTER_ROLE} --password-file DIR/{ROUTER_ROLE}"
+                                 + (f" (got user {creds.user!r})" if creds is not None else ""))
+            args.router_credentials = creds
+    elif args.user is not None or args.password_file is not None:
+        raise UsageError("--user and --password-file are for --connect with --dictionary (a mesh with "
+                         "access control)")
+    from tools.router import main as router_main
+
     return router_main(args)
 
 
@@ -734,12 +814,27 @@ def cmd_credentials(args: argparse.Namespace) -> int:
 
     if not 0 <= args.robots <= 10_000:
         raise UsageError(f"--robots must be in 0..10000, got {args.robots}")
+    routers = {}
     try:
-        paths = write_credentials_dir(args.dir, credential_users(args.robots),
-                                      0o644 if args.for_compose else 0o600)
+        if args.router:
+            from tools.tls import parse_router_spec
+
+            for spec in args.router:
+                name, hosts = parse_router_spec(spec)
+                if name in routers:
+                    raise AclError(f"--router {name} appears twice")
+                routers[name] = hosts
+        mode = 0o644 if args.for_compose else 0o600
+        paths = write_credentials_dir(args.dir, credential_users(args.robots), mode)
+        if routers:
+            from tools.tls import make_router_certificates
+
+            paths.update({f"tls/{k}": v for k, v in make_router_certificates(args.dir, routers, mode).items()})
     except AclError as e:
         raise UsageError(str(e)) from None
-    print(f"{PROG} credentials: wrote {paths['users']} and {len(paths) - 1} password files", file=sys.stderr)
+    n_tls = f" and {len(routers)} router certificate(s) in {args.dir}/tls" if routers else ""
+    print(f"{PROG} credentials: wrote {paths['users']} and {len(credential_users(args.robots))} password "
+          f"files{n_tls}", file=sys.stderr)
     return 0
 
 

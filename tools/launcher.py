@@ -60,12 +60,12 @@ def die_with_parent() -> None:
         os.kill(os.getpid(), signal.SIGTERM)
 
 
-def endpoint_address(endpoint: str) -> tuple[str, int]:
-    """'tcp/127.0.0.1:7447' -> ('127.0.0.1', 7447)."""
+def endpoint_address(endpoint: str, protocols: tuple[str, ...] = ("tcp",)) -> tuple[str, int]:
+    """'tcp/127.0.0.1:7447' -> ('127.0.0.1', 7447); `protocols`: the ones accepted."""
     proto, _, addr = endpoint.partition("/")
     host, _, port = addr.rpartition(":")
-    if proto != "tcp" or not host or not port.isdigit():
-        raise ValueError(f"endpoint must look like tcp/HOST:PORT, got {endpoint!r}")
+    if proto not in protocols or not host or not port.isdigit():
+        raise ValueError(f"endpoint must look like {' or '.join(f'{p}/HOST:PORT' for p in protocols)}, got {endpoint!r}")
     return host.strip("[]"), int(port)
 
 

@@ -4,6 +4,14 @@ With `--dictionary FILE` it authenticates every session (usrpwd: one `user:passw
 and applies the default-deny access control of tools/acl.py, built from the file's user
 names and `--run`; without it, anyone who reaches the endpoint may do anything.
 
+With `--connect EP` (repeatable) it also links to other routers, a mesh: it retries while one
+is away (every CONNECT_RETRY_MAX_MS at most) and prints each link that comes and goes. With
+access control every router of the mesh has the same dictionary and run; the link between two
+routers must be tls/ (mutual TLS with certificates of the run's CA, tools/tls.py): the connecting
+router presents user `router` (usrpwd), the other router's certificate names it (ACL subject
+`router-tls`), so both ends give the link the `router` role and each router enforces the robots'
+rules on its own clients. A tcp/ link to another host is refused unless `--insecure`.
+
 With `--exit-after-run` it ends by itself when run `--run` is over (compose: the stack returns
 when the run ends): status 0 once the world's clock said "done" and every liveliness token of
 the run (world, recorder, robots) is gone; status 1 if the world left before its run was done,
@@ -18,8 +26,12 @@ import sys
 import threading
 import time
 
-from agent.transport import open_error, open_session
+from agent.transport import Credentials, open_error, open_session
 from tools.acl import access_control, read_dictionary
+
+CONNECT_RETRY_INIT_MS = 250  # ms, first wait before a router retries a link that failed
+CONNECT_RETRY_MAX_MS = 1000  # ms, longest wait between its retries (zenoh's default: 4000)
+LINK_POLL_S = 0.5  # s, how often the router looks at its links to other routers (for its log)
 
 
 def auth_settings(dictionary: str, run: str) -> dict[str, str]:
@@ -29,6 +41,51 @@ def auth_settings(dictionary: str, run: str) -> dict[str, str]:
         "transport/auth/usrpwd/dictionary_file": json.dumps(str(dictionary)),
         "access_control": json.dumps(acl),
     }
+
+
+def mesh_settings(connect: list[str]) -> dict[str, str]:
+    """Retry links to other routers for ever, soon after they fail (zenoh router defaults:
+    infinite timeout, no exit on failure; the retry period is shortened)."""
+    if not connect:
+        return {}
+    return {
+        "connect/timeout_ms": "-1",
+        "connect/exit_on_failure": "false",
+        "connect/retry": json.dumps({"period_init_ms": CONNECT_RETRY_INIT_MS,
+                                     "period_max_ms": CONNECT_RETRY_MAX_MS, "period_increase_factor": 2}),
+    }
+
+
+def router_settings(args) -> dict[str, str]:
+    """Every zenoh setting of `hunt router` beyond mode, endpoints and credentials, as one dict
+    of zenoh config keys -> JSON5 text (raises AclError for a bad dictionary)."""
+    from tools.tls import tls_settings
+
+    out: dict[str, str] = {}
+    if args.dictionary:
+        out.update(auth_settings(args.dictionary, args.run))
+    if getattr(args, "tls_cert", None):
+        out.update(tls_settings(args.tls_ca, args.tls_cert, args.tls_key))
+    out.update(mesh_settings(list(getattr(args, "connect", None) or [])))
+    return out
+
+
+class LinkLog:
+    """Prints each link to another router that comes up or goes (the mesh, for the log)."""
+
+    def __init__(self, session):
+        self.session, self.known = session, set()
+
+    def poll(self) -> None:
+        try:
+            now = {str(z) for z in self.session.info.routers_zid()}
+        except Exception:  # a closing session
+            return
+        for z in sorted(now - self.known):
+            print(f"[router] linked to router {z}", file=sys.stderr, flush=True)
+        for z in sorted(self.known - now):
+            print(f"[router] lost the link to router {z} (retrying while it is away)", file=sys.stderr, flush=True)
+        self.known = now
 
 
 WORLD_WAIT_S = 300.0  # s, --exit-after-run: a world that never appears ends the router (status 1)
@@ -92,12 +149,14 @@ class RunWatch:
                 return 1, f"no world appeared in run '{self.run}' within {WORLD_WAIT_S:g} s"
         return None
 
-    def wait(self, stop: threading.Event) -> int | None:
+    def wait(self, stop: threading.Event, links: LinkLog | None = None) -> int | None:
         """Until the run is over (its status) or `stop` is set (None)."""
         t_start = time.monotonic()
         while not stop.is_set():
             self.changed.wait(0.5)
             self.changed.clear()
+            if links is not None:
+                links.poll()
             v = self.verdict(t_start)
             if v is not None:
                 stop.wait(LINGER_S)
@@ -110,17 +169,27 @@ def main(args) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, lambda *_: stop.set())
-    extra = auth_settings(args.dictionary, args.run) if args.dictionary else None
+    extra = router_settings(args)
+    listen = list(args.listen)
+    connect = list(getattr(args, "connect", None) or [])
+    # the router's own credentials are for its links to other routers (usrpwd is one-way: the
+    # connecting side presents them); without --connect it presents none
+    credentials: Credentials | None = getattr(args, "router_credentials", None) if connect else None
     try:
-        # a router never presents credentials of its own: it does not connect anywhere
-        session = open_session("router", listen=[args.listen], credentials=None, extra=extra)
+        session = open_session("router", listen=listen, connect=connect, credentials=credentials, extra=extra)
     except Exception as exc:  # zenoh raises ZError for a busy or malformed endpoint
-        print(f"hunt: error: {open_error(exc, args.listen)}", file=sys.stderr)
+        print(f"hunt: error: {open_error(exc, ', '.join(listen))}", file=sys.stderr)
         return 2
     scope = f"access control on (run {args.run!r})" if args.dictionary else "no access control"
-    print(f"[router] listening on {args.listen}, {scope}", file=sys.stderr, flush=True)
-    status = RunWatch(session, args.run).wait(stop) if getattr(args, "exit_after_run", False) else None
-    if status is None:
-        stop.wait()
+    tls = ", mutual TLS on tls/ links" if getattr(args, "tls_cert", None) else ""
+    mesh = f", linking to {', '.join(connect)}" if connect else ""
+    print(f"[router] listening on {', '.join(listen)}, {scope}{tls}{mesh}", file=sys.stderr, flush=True)
+    links = LinkLog(session)
+    if getattr(args, "exit_after_run", False):
+        status = RunWatch(session, args.run).wait(stop, links)
+    else:
+        status = None
+        while not stop.wait(LINK_POLL_S):
+            links.poll()
     session.close()
     return status or 0
