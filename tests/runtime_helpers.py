@@ -125,13 +125,16 @@ def alive(pid: int, start_ticks: int) -> bool:
 class Proc:
     """One `hunt` process started by the test, output in files."""
 
-    def __init__(self, name: str, args: list[str], out_dir: Path):
+    def __init__(self, name: str, args: list[str], out_dir: Path, prefix: tuple[str, ...] = (),
+                 module: str = "tools"):
+        """`prefix`: a command that runs the process, e.g. ('ip', 'netns', 'exec', NS), which
+        execs it (the PID is the process's); `module`: what `python -m` runs."""
         self.name, self.args = name, args
         self.out_path = out_dir / f"{name}.out"
         self.err_path = out_dir / f"{name}.err"
         with open(self.out_path, "wb") as out, open(self.err_path, "wb") as err:
             self.popen = subprocess.Popen(
-                [sys.executable, "-m", "tools", *args],
+                [*prefix, sys.executable, "-m", module, *args],
                 cwd=REPO,
                 stdin=subprocess.DEVNULL,
                 stdout=out,
@@ -172,10 +175,10 @@ class Procs:
         self.adopted: dict[int, int] = {}  # descendants (pid -> start time), e.g. hunt up's children
         self._names: dict[str, int] = {}
 
-    def start(self, name: str, *args: str) -> Proc:
+    def start(self, name: str, *args: str, prefix: tuple[str, ...] = (), module: str = "tools") -> Proc:
         n = self._names.get(name, 0)
         self._names[name] = n + 1
-        proc = Proc(name if n == 0 else f"{name}-{n}", [str(a) for a in args], self.out_dir)
+        proc = Proc(name if n == 0 else f"{name}-{n}", [str(a) for a in args], self.out_dir, prefix, module)
         self.items.append(proc)
         return proc
 
