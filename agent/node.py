@@ -56,8 +56,12 @@ def log(robot, text: str) -> None:
 
 
 class AgentNode:
-    def __init__(self, connect: str, run: str, robot: int | None, join_timeout_s: float, world_timeout_s: float):
+    def __init__(self, connect: str, run: str, robot: int | None, join_timeout_s: float, world_timeout_s: float,
+                 world_grace_s: float = WORLD_GRACE_S):
         self.connect, self.run = connect, run
+        # behind a link between hosts (a mesh) the world's token also vanishes while the link is
+        # down, with this agent's own router still there: wait this long before deciding it left
+        self.world_grace_s = world_grace_s
         self.requested = -1 if robot is None else robot
         self.robot = self.requested
         self.join_timeout_s = join_timeout_s
@@ -220,7 +224,7 @@ class AgentNode:
         listed = False
         try:
             while not self.stop.is_set():
-                if gone_at is not None and time.monotonic() - gone_at >= WORLD_GRACE_S:
+                if gone_at is not None and time.monotonic() - gone_at >= self.world_grace_s:
                     gone_at = None
                     if has_router(session):
                         log(self.robot, "error: the world left the run (its liveliness token vanished); exiting")
@@ -289,7 +293,8 @@ class AgentNode:
 
 
 def main(args) -> int:
-    node = AgentNode(args.connect, args.run, args.id, args.join_timeout_s, args.world_timeout_s)
+    node = AgentNode(args.connect, args.run, args.id, args.join_timeout_s, args.world_timeout_s,
+                     getattr(args, "world_grace_s", WORLD_GRACE_S))
 
     def _stop(signum, frame):
         node.stop.set()

@@ -1,12 +1,15 @@
 """Security probe run inside the image on a compose stack's network (tests/test_compose.py).
 
     python3 /probe.py --connect tcp/router:7447 --run RUN --user robot-1 --password-file F
-        [--other 0] [--seconds 5]
+        [--other 0] [--join-other 0] [--seconds 5]
 
 With the given (robot) credentials it subscribes to `**`, `hunt/**` and the truth, watches
 every liveliness token, queries `hunt/**` and `**`, and publishes bytes no decoder accepts on
 another robot's actuate/radio/sense (only with --other) and on the world's truth, clock and
-stats. It also tries to open a session without credentials and with a wrong password.
+stats. It also tries to open a session without credentials and with a wrong password. With
+--join-other N it asks the world's join for robot N and for any id (a robot-<i> user may ask
+for <i> only: no reply may come) and for its own id, with bytes no decoder accepts (the world
+answers that one with an error and counts it rejected: the positive control).
 Prints one JSON object: what it received and what was refused.
 """
 
@@ -40,6 +43,7 @@ def main() -> int:
     p.add_argument("--user", required=True)
     p.add_argument("--password-file", required=True)
     p.add_argument("--other", type=int, default=None)
+    p.add_argument("--join-other", type=int, default=None)
     p.add_argument("--seconds", type=float, default=5.0)
     a = p.parse_args()
     password = read_password_file(a.password_file)
@@ -72,6 +76,12 @@ def main() -> int:
             puts += 1
         time.sleep(0.05)
     replies = sum(1 for key in ("hunt/**", "**", f"{root}/**") for r in s.get(key, timeout=1.0) if r.ok is not None)
+    if a.join_other is not None:
+        out["join_other_replies"] = sum(1 for key in (f"{root}/world/join/{a.join_other}", f"{root}/world/join/any")
+                                        for _ in s.get(key, payload=SPOOF, timeout=1.0))
+        if a.user.startswith("robot-"):
+            out["join_own_replies"] = [r.err.payload.to_bytes().decode(errors="replace") if r.err is not None else "ok"
+                                       for r in s.get(f"{root}/world/join/{a.user[6:]}", payload=SPOOF, timeout=3.0)]
     time.sleep(0.5)
     with lock:
         out.update(received=dict(keys), tokens=sorted(set(tokens)), query_replies=replies, spoofed_puts=puts)

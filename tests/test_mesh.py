@@ -160,7 +160,7 @@ def test_lockstep_across_two_hosts_equals_hunt_sim_and_nothing_leaves_a_host_in_
 
     # attacks from host B while the world waits (it publishes its clock and answers joins)
     probes = {}
-    for user, extra in (("robot-2", ("--other", "0")), ("robot", ())):
+    for user, extra in (("robot-2", ("--other", "0", "--join-other", "0")), ("robot", ())):
         p = procs.start(f"probe-{user}", "--connect", LOCAL, "--run", run, "--user", user, "--password-file",
                         creds / user, "--seconds", str(PROBE_S), *extra, prefix=b.exec, module="tests.compose_probe")
         assert p.wait(60.0) == 0, p.stderr()
@@ -173,13 +173,18 @@ def test_lockstep_across_two_hosts_equals_hunt_sim_and_nothing_leaves_a_host_in_
         assert r["spoofed_puts"] > 0
         # the positive control: the world's clock crossed the mesh to B; nothing else did
         assert set(r["received"]) == {f"{root}/world/clock"}, (user, r["received"])
+    # robot-2 cannot ask to join as robot 0 or as any id; its own join key reaches the world
+    assert probes["robot-2"]["join_other_replies"] == 0, probes["robot-2"]
+    assert len(probes["robot-2"]["join_own_replies"]) == 1 and "malformed" in probes["robot-2"]["join_own_replies"][0]
 
     agents = [hunt_in(procs, h, f"agent-{i}", creds, f"robot-{i}", "agent", "--run", run)
               for h, ids in ((a, ROBOTS_A), (b, ROBOTS_B)) for i in ids]
     assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
     for p in [*agents, *recorders]:
         assert p.wait(EXIT_TIMEOUT_S) == 0, f"{p.name}: {p.stderr()[-2000:]}"
-    assert re.search(r"rejected 0, late 0 ", world.stderr()), world.stderr()[-1500:]
+    # the one message the world rejected: robot-2's malformed join on its own key (the control);
+    # the spoofed truth, clock, stats and robot 0's actuate/radio/sense never reached it
+    assert re.search(r"rejected 1, late 0 ", world.stderr()), world.stderr()[-1500:]
     for c in (cap_a, cap_b):
         c.signal(signal.SIGTERM)
         assert c.wait(EXIT_TIMEOUT_S) == 0, c.stderr()
@@ -195,7 +200,7 @@ def test_lockstep_across_two_hosts_equals_hunt_sim_and_nothing_leaves_a_host_in_
     for tag, rep in reports.items():
         assert rep.wait(RUN_TIMEOUT_S) == 0, rep.stderr()
         got = json_line(rep.stdout())
-        assert got["messages"]["rejected"] == 0 and got["messages"]["late"] == 0, (tag, got["messages"])
+        assert got["messages"]["rejected"] == 1 and got["messages"]["late"] == 0, (tag, got["messages"])
         assert {k: v for k, v in got.items() if k not in IGNORED_SUMMARY_KEYS} == {
             k: v for k, v in want.items() if k not in IGNORED_SUMMARY_KEYS}, f"recorder on {tag}"
         with np.load(tmp_path / f"report-{tag}.npz") as x, np.load(tmp_path / "sim.npz") as y:

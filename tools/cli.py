@@ -272,6 +272,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="give up if no world answers within S seconds (default: 30)")
     agent.add_argument("--world-timeout-s", type=float, default=10.0, metavar="S",
                        help="exit if the world is silent for S seconds during the run (default: 10)")
+    agent.add_argument("--world-grace-s", type=float, default=1.0, metavar="S",
+                       help="after the world's liveliness token vanished while this agent's router is "
+                       "still there, wait S seconds for it to come back before exiting (the world left); "
+                       "on a host other than the world's, a link between the routers that goes down "
+                       "looks the same: set S (and --world-timeout-s) above the longest outage to "
+                       "ride it out and re-join (default: 1)")
     agent.set_defaults(func=cmd_agent)
 
     router = sub.add_parser(
@@ -662,6 +668,7 @@ def cmd_world(args: argparse.Namespace) -> int:
 def cmd_agent(args: argparse.Namespace) -> int:
     if args.id is not None and args.id < 0:
         raise UsageError(f"--id must be >= 0, got {args.id}")
+    _positive("--world-grace-s", args.world_grace_s)
     _apply_credentials(args)
     _id_from_user(args)
     from agent.node import main as agent_main

@@ -31,6 +31,10 @@ from tools.acl import access_control, read_dictionary
 
 CONNECT_RETRY_INIT_MS = 250  # ms, first wait before a router retries a link that failed
 CONNECT_RETRY_MAX_MS = 1000  # ms, longest wait between its retries (zenoh's default: 4000)
+MESH_LEASE_MS = 4000  # ms, lease a mesh router announces (zenoh: 10000): its links to other
+# routers close this long after the last word, so a cut between hosts shows as a partition
+# within ~4 s (robots behind it leave, then re-join once it is back) rather than racing the
+# restore; its clients detect a dead router as fast (keep-alives every lease / 4 = 1 s)
 LINK_POLL_S = 0.5  # s, how often the router looks at its links to other routers (for its log)
 
 
@@ -43,12 +47,14 @@ def auth_settings(dictionary: str, run: str) -> dict[str, str]:
     }
 
 
-def mesh_settings(connect: list[str]) -> dict[str, str]:
-    """Retry links to other routers for ever, soon after they fail (zenoh router defaults:
-    infinite timeout, no exit on failure; the retry period is shortened)."""
+def mesh_settings(connect: list[str], listen: list[str] = ()) -> dict[str, str]:
+    """A router of a mesh (it links to others, or listens on tls/ for them): a lease of
+    MESH_LEASE_MS; with --connect, retry for ever, soon after a link failed (zenoh router
+    defaults: infinite timeout, no exit on failure; the retry period is shortened)."""
+    out = {"transport/link/tx/lease": str(MESH_LEASE_MS)} if connect or any(e.startswith("tls/") for e in listen) else {}
     if not connect:
-        return {}
-    return {
+        return out
+    return {**out,
         "connect/timeout_ms": "-1",
         "connect/exit_on_failure": "false",
         "connect/retry": json.dumps({"period_init_ms": CONNECT_RETRY_INIT_MS,
@@ -66,15 +72,36 @@ def router_settings(args) -> dict[str, str]:
         out.update(auth_settings(args.dictionary, args.run))
     if getattr(args, "tls_cert", None):
         out.update(tls_settings(args.tls_ca, args.tls_cert, args.tls_key))
-    out.update(mesh_settings(list(getattr(args, "connect", None) or [])))
+    out.update(mesh_settings(list(getattr(args, "connect", None) or []), list(getattr(args, "listen", None) or [])))
     return out
 
 
 class LinkLog:
-    """Prints each link to another router that comes up or goes (the mesh, for the log)."""
+    """Prints each link to another router that comes up or goes (the mesh). With a run name
+    (--run NAME, not '*') it also publishes the line on hunt/NAME/log/router, so the recordings
+    say when the hosts were apart (a recorder on the far side hears it once the link is back
+    only if it is this router's)."""
 
-    def __init__(self, session):
-        self.session, self.known = session, set()
+    def __init__(self, session, run: str | None = None):
+        self.session, self.known, self.seq = session, set(), 0
+        self.run = run if run and "*" not in run else None
+        try:
+            self.me = str(session.info.zid())
+        except Exception:
+            self.me = "?"
+
+    def _say(self, level: str, text: str) -> None:
+        print(f"[router] {text}", file=sys.stderr, flush=True)
+        if self.run is None:
+            return
+        from agent import protocol as P
+
+        self.seq += 1
+        try:
+            line = P.LogLine(level, f"router {self.me}", text)
+            self.session.put(P.key_log(self.run, "router"), P.encode(line, self.seq, time.time_ns()))
+        except Exception:  # a closing session: the line is on stderr
+            pass
 
     def poll(self) -> None:
         try:
@@ -82,9 +109,9 @@ class LinkLog:
         except Exception:  # a closing session
             return
         for z in sorted(now - self.known):
-            print(f"[router] linked to router {z}", file=sys.stderr, flush=True)
+            self._say("info", f"linked to router {z}")
         for z in sorted(self.known - now):
-            print(f"[router] lost the link to router {z} (retrying while it is away)", file=sys.stderr, flush=True)
+            self._say("warning", f"lost the link to router {z} (retrying while it is away)")
         self.known = now
 
 
@@ -184,7 +211,7 @@ def main(args) -> int:
     tls = ", mutual TLS on tls/ links" if getattr(args, "tls_cert", None) else ""
     mesh = f", linking to {', '.join(connect)}" if connect else ""
     print(f"[router] listening on {', '.join(listen)}, {scope}{tls}{mesh}", file=sys.stderr, flush=True)
-    links = LinkLog(session)
+    links = LinkLog(session, args.run)
     if getattr(args, "exit_after_run", False):
         status = RunWatch(session, args.run).wait(stop, links)
     else:

@@ -357,6 +357,8 @@ class WorldNode:
                 out.append((t, rid, "leave"))
         for rid in sorted(tokens):
             if rid not in self.world.robots:
+                if t > 0:  # the joins at t = 0 are the start; later ones say so (the recording too)
+                    log(f"robot {rid} joined at t = {t:g} s (its liveliness token is there)")
                 self.world.add_robot(rid)
                 self.misses[rid] = 0
                 out.append((t, rid, "join"))
