@@ -247,3 +247,88 @@ def test_a_router_with_another_ca_without_credentials_or_a_wrong_password_is_ref
         assert linked(p) == 0 and p.poll() is None, f"{p.name}: {p.stderr()}"
     assert linked(ra) == 1, ra.stderr()
     no_traceback(ra, good, *bad)
+
+
+CUT_AT_S = 4.0  # s wall after the world started: the veth goes down ...
+CUT_FOR_S = 10.0  # ... for this long, then up again
+REALTIME_DURATION_S = 32.0  # s simulated = wall (rate 1)
+PARTITION_AGENT_ARGS = ("--world-timeout-s", "30", "--world-grace-s", "30")  # above the cut: ride it out
+LEAVE_WINDOW_S = (CUT_AT_S, CUT_AT_S + CUT_FOR_S + 1.5)  # the lease (4 s) ends the link within the cut
+REJOIN_AFTER_RESTORE_S = 10.0  # s, the link re-made (retry <= 1 s) and the tokens back
+KILL_TOL_S = 2.0  # s, from the SIGKILL of an agent to its leave (realtime: ROUTER_GRACE_S + a tick)
+
+
+def _events(report: dict) -> dict[int, list[tuple[str, float]]]:
+    out: dict[int, list[tuple[str, float]]] = {}
+    for e in report["membership_events"]:
+        out.setdefault(e["robot"], []).append((e["event"], e["t_s"]))
+    return out
+
+
+def test_a_cut_between_the_hosts_is_ridden_out_and_membership_says_what_happened(hosts, mesh_procs, tmp_path, run_id):
+    """Realtime run; the veth is down for 10 s, then up; afterwards robot 3 (on B) is killed and
+    robot 4 added on B. Robots 2 and 3 leave when the link's lease ends, come back when it is
+    re-made (their agents wait: --world-grace-s), 3 leaves at its kill, 4 joins; every process
+    but the killed one ends with status 0 and the recording holds it all, the routers' log
+    lines included."""
+    from tools import mcap_io as M
+
+    procs, run, a, b = mesh_procs, run_id, hosts.a, hosts.b
+    creds = credentials(tmp_path / "creds", robots=5)
+    ra = router(procs, a, "router-a", creds, run, cert="a", listen_tls=True)
+    rb = router(procs, b, "router-b", creds, run, cert="b", connect=f"tls/{a.ip}:{TLS_PORT}", user_from=creds)
+    wait_for(lambda: linked(ra) and linked(rb), UP_TIMEOUT_S, "routers a and b to link")
+    scen = ["hunt", "--duration", str(REALTIME_DURATION_S), "--seed", str(SEED)]
+    rec_path = tmp_path / "rec.mcap"
+    rec = hunt_in(procs, a, "recorder", creds, "recorder", "record", rec_path, *scen, "--clock", "realtime", "--run", run)
+    wait_for(lambda: "recording run" in rec.stderr() or rec.poll() is not None, UP_TIMEOUT_S, "the recorder")
+    world = hunt_in(procs, a, "world", creds, "world", "world", *scen, "--clock", "realtime", "--run", run)
+    agents = {i: hunt_in(procs, h, f"agent-{i}", creds, f"robot-{i}", "agent", "--run", run,
+                         *(PARTITION_AGENT_ARGS if h is b else ()))
+              for h, ids in ((a, ROBOTS_A), (b, ROBOTS_B)) for i in ids}
+    wait_for(lambda: "starting" in world.stderr() or world.poll() is not None, RUN_TIMEOUT_S, "the run to start")
+    t0 = time.monotonic()
+    time.sleep(CUT_AT_S)
+    hosts.cut()
+    try:
+        time.sleep(CUT_FOR_S)
+    finally:
+        hosts.restore()
+    t_restore = time.monotonic() - t0
+    wait_for(lambda: all(f"robot {i} joined at" in world.stderr() for i in ROBOTS_B) or world.poll() is not None,
+             REJOIN_AFTER_RESTORE_S, "robots 2 and 3 back in the world")
+    agents[3].popen.kill()
+    t_kill = time.monotonic() - t0
+    agents[4] = hunt_in(procs, b, "agent-4", creds, "robot-4", "agent", "--run", run, *PARTITION_AGENT_ARGS)
+    assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
+    for i, p in agents.items():
+        assert p.wait(EXIT_TIMEOUT_S) == (-signal.SIGKILL if i == 3 else 0), f"agent {i}: {p.stderr()[-2000:]}"
+    assert rec.wait(EXIT_TIMEOUT_S) == 0, rec.stderr()[-2000:]
+    no_traceback(ra, rb, world, rec, *agents.values())
+    for r in (ra, rb):
+        assert "lost the link to router" in r.stderr() and linked(r) == 2, r.stderr()
+
+    rep = procs.start("report", "report", rec_path, "--json")
+    assert rep.wait(RUN_TIMEOUT_S) == 0, rep.stderr()
+    report = json_line(rep.stdout())
+    ev = _events(report)
+    print(f"\n[mesh cut] restore at {t_restore:.1f} s, kill at {t_kill:.1f} s; membership {ev}; "
+          f"messages {report['messages']}")
+    assert {r: [e for e, _ in v] for r, v in ev.items()} == {
+        0: ["join"], 1: ["join"], 2: ["join", "leave", "join"], 3: ["join", "leave", "join", "leave"], 4: ["join"]}
+    for r in (2, 3):
+        (_, t_join0), (_, t_leave), (_, t_back) = ev[r][:3]
+        assert t_join0 == 0.0
+        assert LEAVE_WINDOW_S[0] < t_leave < LEAVE_WINDOW_S[1], (r, t_leave)
+        assert t_restore - 1.0 < t_back < t_restore + REJOIN_AFTER_RESTORE_S, (r, t_back)
+    assert t_kill - 1.0 < ev[3][3][1] < t_kill + KILL_TOL_S, ev[3]
+    assert ev[4][0][1] > t_kill - 1.0
+    assert report["messages"]["rejected"] == 0 and report["messages"]["late"] > 0  # the outage: held, counted late
+
+    with M.open_recording(rec_path) as recording:
+        assert recording.end_metadata is not None  # a complete file, not a recovered one
+        lines = [json.loads(m.data) for m in recording.messages([f"hunt/{run}/log/router", f"hunt/{run}/log/world"])]
+    texts = [ln["text"] for ln in lines]
+    assert any(t.startswith("lost the link to router") for t in texts), texts
+    assert sum(t.startswith("linked to router") for t in texts) >= 2, texts  # A's: at start and after the cut
+    assert sum("its liveliness token vanished" in t for t in texts) == 3, texts  # 2, 3 (the cut), 3 (the kill)
