@@ -11,6 +11,9 @@
 #   HUNT_WAIT_ALIVE=KEY   before hunt: wait until the liveliness token KEY is visible through the
 #                         router (the world waits for the recorder's token: nothing is lost),
 #                         at most HUNT_WAIT_S s; status 1 if it never is.
+#   HUNT_MESH_LISTEN=EP, HUNT_MESH_CONNECT=EP
+#                         `hunt router` only: add --listen EP / --connect EP --user router
+#                         --password-file /run/secrets/router (docker/stack.yaml, several nodes)
 #   HUNT_READY=tcp:H:P | alive:KEY
 #                         once hunt runs and H:P accepts TCP / the token KEY is visible, touch
 #                         /tmp/ready (the health check is `test -f /tmp/ready`: no python, no
@@ -92,6 +95,14 @@ if [ -n "${HUNT_READY:-}" ]; then
             *) false ;;
         esac && touch "$READY"
     ) &
+fi
+
+# the router of the Swarm stack (docker/stack.yaml): its mesh endpoints from the environment,
+# so one global service serves one node (none) and several (a tls/ listener and link)
+if [ "${1:-}" = router ]; then
+    [ -n "${HUNT_MESH_LISTEN:-}" ] && set -- "$@" --listen "$HUNT_MESH_LISTEN"
+    [ -n "${HUNT_MESH_CONNECT:-}" ] && set -- "$@" --connect "$HUNT_MESH_CONNECT" \
+        --user router --password-file "${HUNT_ROUTER_PASSWORD_FILE:-/run/secrets/router}"
 fi
 
 run_child hunt "$@"
