@@ -12,7 +12,7 @@
 # network), which is why the router is a global service (one task per node). The routers of
 # several nodes link with mutual TLS: on every node the router listens on tls/0.0.0.0:7448 and
 # connects to HUNT_MESH_CONNECT (e.g. tls/NODE1_IP:7448, the first node's; that node's own
-# router then retries a link to itself, which zenoh refuses, harmlessly). The one router
+# router then tries a link to itself, which never comes up: measured, no error, no link). The one router
 # certificate (`--router swarm=...`) names every node's address, since a global service has one
 # set of secrets. One node: leave HUNT_MESH_CONNECT empty (the default) and HUNT_MESH_LISTEN too.
 #
