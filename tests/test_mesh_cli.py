@@ -4,15 +4,33 @@ in tests/test_mesh.py (network namespaces, `-m integration`)."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import stat
 import subprocess
 
 import pytest
 
+from agent.transport import ENV_KEYS
 from tools import cli
 from tools.acl import ALL_MESSAGES, ROUTER_CERT_CN, access_control, credential_users, write_credentials_dir
 from tools.router import router_settings
+
+
+@pytest.fixture(autouse=True)
+def own_environment():
+    """cli.main runs in this process and `--user/--password-file` go into os.environ (as they
+    do in a real `hunt` process): undo that after each test, or every later test of this
+    pytest worker would open its sessions with these credentials."""
+    saved = {k: os.environ[k] for k in ENV_KEYS if k in os.environ}
+    for k in saved:
+        del os.environ[k]
+    try:
+        yield
+    finally:
+        for k in ENV_KEYS:
+            os.environ.pop(k, None)
+        os.environ.update(saved)
 
 
 def error_of(capsys, *argv: str) -> str:

@@ -302,7 +302,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "and enforce the default-deny ACL of docs/SECURITY.md (default: no "
                         "authentication, no access control)")
     router.add_argument("--run", metavar="NAME", default="*",
-                        help="with --dictionary: the run the ACL admits, keys hunt/NAME/** "
+                        help="with --dictionary: the run the ACL admits, keys hunt/NAME/**; a NAME "
+                        "(not '*') also gets this router's link changes on hunt/NAME/log/router "
                         "(default: '*', every run)")
     router.add_argument("--user", metavar="NAME",
                         help="with --connect and --dictionary: the user this router presents to the "
@@ -318,8 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "when listening and when connecting (mutual TLS)")
     router.add_argument("--tls-key", metavar="FILE", help="for tls/ endpoints: its private key (DIR/tls/NAME.key)")
     router.add_argument("--insecure", action="store_true",
-                        help="allow a --connect tcp/ link to another host: passwords and data cross "
-                        "the network in clear (default: refused; use tls/)")
+                        help="allow a --connect tcp/ link to another host (only without --dictionary): "
+                        "every message, truth included, crosses the network in clear (default: "
+                        "refused; use tls/)")
     router.add_argument("--exit-after-run", action="store_true",
                         help="end by itself when run --run is over: status 0 once the world's clock "
                         "said done and every participant (world, recorder, robots) left, 1 if the "
@@ -778,8 +780,8 @@ def cmd_router(args: argparse.Namespace) -> int:
     for ep in args.connect:
         host, _ = endpoint_address(ep, ("tcp", "tls"))
         if ep.startswith("tcp/") and not _is_loopback(host) and not args.insecure:
-            raise UsageError(f"--connect {ep}: a plain tcp/ link to another host carries passwords and "
-                             "truth in clear; use tls/HOST:PORT (hunt credentials --router) or pass --insecure")
+            raise UsageError(f"--connect {ep}: a plain tcp/ link to another host carries every message, "
+                             "truth included, in clear; use tls/HOST:PORT (hunt credentials --router) or pass --insecure")
         if ep.startswith("tcp/") and args.dictionary is not None:
             raise UsageError(f"--connect {ep} with --dictionary: a router cannot tell who answers a tcp/ "
                              "link (usrpwd authenticates the connecting side only), so its ACL would deny "
