@@ -49,6 +49,7 @@ REFUSED_OBSERVE_S = 3.0  # s wall, bad routers retry (every <= 1 s) and must sti
 DURATION_S, SEED = 20.0, 3
 ROBOTS_A, ROBOTS_B = (0, 1), (2, 3)
 PROBE_S = 2.0  # s wall, how long each attacking probe publishes
+PROBE_DURING_S = 30.0  # s wall, the probe beside the running robots: longer than start-up + the run
 IGNORED_SUMMARY_KEYS = {"wall_s", "realtime_factor", "clock", "messages", "startup_s", "recording"}
 TRUTH_MARKERS = (b"hunt.Truth", b"world/truth")  # in every truth message / its key declaration
 
@@ -177,11 +178,20 @@ def test_lockstep_across_two_hosts_equals_hunt_sim_and_nothing_leaves_a_host_in_
     assert probes["robot-2"]["join_other_replies"] == 0, probes["robot-2"]
     assert len(probes["robot-2"]["join_own_replies"]) == 1 and "malformed" in probes["robot-2"]["join_own_replies"][0]
 
+    # and while it runs: robot-2's credentials beside agent 2 on B, where robot 3's sense arrives
+    # too (agent 3 is on B): only robot 2's own sense and the clock may reach this session
+    during = procs.start("probe-during", "--connect", LOCAL, "--run", run, "--user", "robot-2", "--password-file",
+                         creds / "robot-2", "--seconds", str(PROBE_DURING_S), "--other", "3", prefix=b.exec,
+                         module="tests.compose_probe")
     agents = [hunt_in(procs, h, f"agent-{i}", creds, f"robot-{i}", "agent", "--run", run)
               for h, ids in ((a, ROBOTS_A), (b, ROBOTS_B)) for i in ids]
     assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
     for p in [*agents, *recorders]:
         assert p.wait(EXIT_TIMEOUT_S) == 0, f"{p.name}: {p.stderr()[-2000:]}"
+    assert during.wait(PROBE_DURING_S + 30.0) == 0, during.stderr()
+    seen = json_line(during.stdout())["received"]
+    assert set(seen) == {f"{root}/world/clock", f"{root}/robot/2/sense"}, seen  # no robot 3 sense, no truth
+    assert seen[f"{root}/robot/2/sense"] >= round(DURATION_S / 0.05) // 2, seen  # it listened through the run
     # the one message the world rejected: robot-2's malformed join on its own key (the control);
     # the spoofed truth, clock, stats and robot 0's actuate/radio/sense never reached it
     assert re.search(r"rejected 1, late 0 ", world.stderr()), world.stderr()[-1500:]
