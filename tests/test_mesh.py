@@ -337,8 +337,8 @@ def test_a_cut_between_the_hosts_is_ridden_out_and_membership_says_what_happened
 
     with M.open_recording(rec_path) as recording:
         assert recording.end_metadata is not None  # a complete file, not a recovered one
-        lines = [json.loads(m.data) for m in recording.messages([f"hunt/{run}/log/router", f"hunt/{run}/log/world"])]
-    texts = [ln["text"] for ln in lines]
+        lines = [M.decode_message(m) for m in recording.messages([f"hunt/{run}/log/router", f"hunt/{run}/log/world"])]
+    texts = [ln.text for ln in lines]
     assert any(t.startswith("lost the link to router") for t in texts), texts
     assert sum(t.startswith("linked to router") for t in texts) >= 2, texts  # A's: at start and after the cut
     assert sum("its liveliness token vanished" in t for t in texts) == 3, texts  # 2, 3 (the cut), 3 (the kill)
