@@ -14,7 +14,7 @@ line) and applies a default-deny ACL built here from the user names alone:
                 the join queryable world/join/*, replies  liveliness of alive/robot/* and
                 liveliness token world/alive              recorder/alive
     recorder    nothing but its token recorder/alive      every key and token of the run
-    launcher    nothing                                   world/{truth,clock,stats},
+    launcher    nothing                                   world/{truth,clock,stats,progress},
                                                           robot/*/estimate, recorder/alive
 
 All keys are under hunt/<run>/ (`run` = "*": every run of one key chunk). Anything not
@@ -142,7 +142,8 @@ def _recorder_rules(p: str) -> list[dict]:
 
 
 def _launcher_rules(p: str) -> list[dict]:
-    seen = [f"{p}/world/truth", f"{p}/world/clock", f"{p}/world/stats", f"{p}/robot/*/estimate"]
+    seen = [f"{p}/world/truth", f"{p}/world/clock", f"{p}/world/stats", f"{p}/world/progress",
+            f"{p}/robot/*/estimate"]
     return [
         _rule("launcher-sub", IN, ("declare_subscriber",), seen),
         _rule("launcher-recv", OUT, ("put",), seen),

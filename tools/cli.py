@@ -191,6 +191,53 @@ def _clock_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+LIVE_DEFAULT = "127.0.0.1:8765"  # tools.live.DEFAULT, the Foxglove app's default connection
+
+
+def _live_args(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--live",
+        metavar="[HOST:]PORT",
+        nargs="?",
+        const=LIVE_DEFAULT,
+        default=None,
+        help=f"serve the run live{what} over the Foxglove WebSocket protocol on HOST:PORT "
+        f"(HOST default 127.0.0.1; --live alone: {LIVE_DEFAULT}, the Foxglove app's default "
+        "connection): the recording's scene, transforms and log channels plus /live/metrics "
+        "(distances, encirclement and estimate errors, late commands); a port in use is an "
+        "error before anything starts (default: off)",
+    )
+    p.add_argument(
+        "--live-rate",
+        type=float,
+        default=20.0,
+        metavar="HZ",
+        help="with --live: at most HZ ticks a second per channel (the messages of one tick "
+        "count once; deletions always pass), the rest dropped, never queued (default: 20)",
+    )
+
+
+def _check_live(args: argparse.Namespace) -> None:
+    """--live [HOST:]PORT parses and its port is free, else a UsageError (exit 2) before anything runs."""
+    if getattr(args, "live", None) is None:
+        return
+    _positive("--live-rate", args.live_rate)
+    from tools.launcher import port_in_use
+    from tools.live import parse_address
+
+    try:
+        host, port = parse_address(args.live)
+    except ValueError as e:
+        raise UsageError(f"--live: {e}") from None
+    shown = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    try:
+        busy = port != 0 and port_in_use(f"tcp/{shown}")
+    except OSError as e:
+        raise UsageError(f"--live {shown}: cannot listen there ({e.strerror or e})") from None
+    if busy:
+        raise UsageError(f"--live {shown}: address in use (another live view? pick a PORT with --live PORT)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog=PROG,
@@ -235,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument("--no-record", action="store_true",
                      help="do not start the recorder (default: record)")
+    _live_args(up, " (from its recorder)")
     up.add_argument("--no-auth", action="store_true",
                     help="run the router without authentication and access control, so agents from "
                     "another shell can join (default: every process gets its own random "
@@ -338,6 +386,7 @@ def _recording_parsers(sub) -> None:
     record.add_argument("--flush-interval-s", type=float, default=1.0, metavar="S",
                         help="close a chunk at the latest S seconds after its first message, so a "
                         "killed recorder loses at most that much (default: 1.0)")
+    _live_args(record, "")
     record.set_defaults(func=cmd_record)
 
     report = sub.add_parser(
@@ -600,6 +649,9 @@ def cmd_up(args: argparse.Namespace) -> int:
         except AclError as e:
             raise UsageError(f"--run: {e} (or use --no-auth)") from None
     _check_outputs(args)
+    if args.live is not None and args.no_record:
+        raise UsageError("--live needs the recorder, which serves it (drop --no-record)")
+    _check_live(args)
     if not args.no_record and not args.record:  # the default runs/<time>-<scenario>.mcap
         _writable_dir("the recordings folder", "runs")
     _warn_window(scenario)
@@ -650,6 +702,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     if not (args.grace_s >= 0 and math.isfinite(args.grace_s)):
         raise UsageError(f"--grace-s must be >= 0, got {args.grace_s}")
     _positive("--flush-interval-s", args.flush_interval_s)
+    _check_live(args)
     _apply_credentials(args)
     from tools.recorder import main as record_main
 

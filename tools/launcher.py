@@ -477,6 +477,13 @@ class Schedule:
         return out
 
 
+def live_argv(args) -> list[str]:
+    """The recorder's --live options of `hunt up --live` (none without it)."""
+    if getattr(args, "live", None) is None:
+        return []
+    return ["--live", args.live, "--live-rate", str(args.live_rate)]
+
+
 def scenario_argv(args) -> list[str]:
     out = [args.scenario]
     for s in args.sets or ():
@@ -633,7 +640,8 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
         if record is not None:
             recorder = children.spawn(
                 "recorder",
-                ["record", record, *scenario_argv(args), "--connect", listen, "--run", run, "--clock", args.clock],
+                ["record", record, *scenario_argv(args), "--connect", listen, "--run", run, "--clock", args.clock,
+                 *live_argv(args)],
                 env=cred("recorder"),
             )
         if recorder is not None and not wait_recorder(session, run, recorder, RECORDER_READY_TIMEOUT_S):

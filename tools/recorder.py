@@ -18,6 +18,7 @@ Exit status: 0 a complete file, 1 the file could not be written (it is then cut 
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import signal
@@ -33,6 +34,7 @@ from agent.params import Scenario
 from agent.transport import has_router, open_error, open_session
 from tools import foxglove as F
 from tools import mcap_io as M
+from tools.live import has_deletions
 
 EXIT_OK = 0
 EXIT_WRITE_FAILED = 1
@@ -56,8 +58,9 @@ def log(text: str) -> None:
 
 class Recorder:
     def __init__(self, path: str, run: str, connect: str, scenario: Scenario | None, clock: str | None,
-                 grace_s: float = GRACE_S, flush_interval_s: float = M.FLUSH_INTERVAL_S):
+                 grace_s: float = GRACE_S, flush_interval_s: float = M.FLUSH_INTERVAL_S, live=None):
         self.path, self.run, self.connect = path, run, connect
+        self.live = live  # None, or the tools.live.LiveServer the Foxglove channels are teed into
         self.scenario, self.clock = scenario, clock
         self.grace_s, self.flush_interval_s = grace_s, flush_interval_s
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -103,6 +106,8 @@ class Recorder:
             w.schema(name, F.schema_data(name))
         for topic, name in F.TOPICS.items():
             self._fox[topic] = w.channel(topic, name)
+            if self.live is not None:  # the same channel, live: what the file says it holds
+                self.live.channel(topic, name, M.SCHEMA_ENCODING, F.schema_data(name), M.MESSAGE_ENCODING)
         # a first message closes the first chunk (the Foxglove schemas) at once
         self._note(f"recording run '{self.run}' to {self.path}", time.time_ns())
         w.flush()
@@ -111,7 +116,10 @@ class Recorder:
     def _note(self, text: str, now_ns: int, level: str = "info") -> None:
         """A log line of the recorder itself, on the Foxglove log channel only."""
         line = P.LogLine(level, "recorder", text)
-        self.writer.message(self._fox[F.TOPIC_LOG], now_ns, M.to_json(F.log_message(line, now_ns)), now_ns)
+        data = M.to_json(F.log_message(line, now_ns))
+        self.writer.message(self._fox[F.TOPIC_LOG], now_ns, data, now_ns)
+        if self.live is not None:
+            self.live.log(F.TOPIC_LOG, data, now_ns)
         self.counts[F.LOG] += 1
 
     def _write_raw(self, key: str, schema: str, cls, data: bytes, log_ns: int, pub_ns: int, seq: int) -> None:
@@ -123,8 +131,11 @@ class Recorder:
         self.counts[schema] += 1
 
     def _write_fox(self, topic: str, msg: dict, log_ns: int, pub_ns: int, seq: int) -> None:
-        self.writer.message(self._fox[topic], log_ns, M.to_json(msg), pub_ns, seq)
+        data = M.to_json(msg)
+        self.writer.message(self._fox[topic], log_ns, data, pub_ns, seq)
         self.counts[F.TOPICS[topic]] += 1
+        if self.live is not None:  # the same bytes; at most its rate, but deletions always
+            self.live.log(topic, data, log_ns, keep=has_deletions(msg))
 
     def handle(self, item) -> None:
         """Write one inbox item: (_DATA, receive ns, key, payload) or (_ALIVE, ns, key, (alive,
@@ -150,6 +161,8 @@ class Recorder:
             return
         pub_ns = stamp if stamp > 0 else log_ns
         self._write_raw(key, P.schema_name(msg), type(msg), M.message_json(msg), log_ns, pub_ns, seq)
+        if self.live is not None:  # the live-only numbers (not recorded)
+            self.live.on_message(key, msg, log_ns)
         if isinstance(msg, P.Truth):
             if key == self._keys["truth"]:
                 for topic, fox in self.scene.on_truth(msg, pub_ns):
@@ -270,12 +283,43 @@ class Recorder:
               f"ended: {self.ended_by}", file=sys.stderr, flush=True)
 
 
+EXIT_LIVE = 2  # the live view's address cannot be served (in use): nothing was started
+
+
+def start_live(address: str | None, rate_hz: float, scenario: Scenario | None, run: str):
+    """The live server of `--live [HOST:]PORT` (None without it); LiveError if it cannot bind."""
+    if address is None:
+        return None
+    from tools import live as L
+
+    host, port = L.parse_address(address)
+    server = L.LiveServer(host, port, rate_hz).start()
+    if scenario is not None:
+        server.watch(scenario.control.R_t, tuple(scenario.run.window_s), run)
+    else:
+        server.watch(5.0, (math.inf, math.inf), run)
+    log(f"live view on {server.url} (Foxglove app: open connection, Foxglove WebSocket, that URL)")
+    return server
+
+
 def main(args, scenario: Scenario | None) -> int:
-    rec = Recorder(args.file, args.run, args.connect, scenario, args.clock, args.grace_s, args.flush_interval_s)
+    from tools.live import LiveError
+
+    try:
+        live = start_live(getattr(args, "live", None), getattr(args, "live_rate", 20.0), scenario, args.run)
+    except LiveError as exc:
+        log(f"error: {exc}")
+        return EXIT_LIVE
+    rec = Recorder(args.file, args.run, args.connect, scenario, args.clock, args.grace_s, args.flush_interval_s,
+                   live=live)
 
     def _stop(signum, frame):
         rec.stop.set()
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    return rec.serve()
+    try:
+        return rec.serve()
+    finally:
+        if live is not None:
+            live.stop()

@@ -9,7 +9,10 @@ It owns the clock, membership and truth:
     the wall-clock deadline; a robot that misses `max_misses` deadlines in a row is dropped;
   * realtime clock: tick every dt / rate wall seconds; a command that is not there when the
     tick ends is held (zero-order hold) and counted late;
-  * truth of every tick on hunt/<run>/world/truth (recorder and launcher only).
+  * truth of every tick on hunt/<run>/world/truth (recorder and launcher only);
+  * every PROGRESS_S wall seconds, the counts so far (a Stats: late commands, ticks, wall
+    time; latencies NaN) on hunt/<run>/world/progress, for live views; the final Stats
+    on world/stats when the run is done.
 Malformed or foreign messages are counted as rejected and dropped. Non-finite torques never
 reach the physics (protocol.decode refuses them; World.step holds the last command).
 """
@@ -36,6 +39,7 @@ ROUTER_GRACE_S = 0.3  # s, realtime: a robot token that vanished is gone only if
 EXIT_NO_ROBOTS = 3
 EXIT_NO_ROUTER = 4
 EXIT_STOPPED = 130
+PROGRESS_S = 0.5  # s wall between two progress messages (Stats so far) on world/progress
 
 
 _LOG_SINK: list = []  # (session, run) once the session is open: log lines also go to zenoh
@@ -440,6 +444,7 @@ class WorldNode:
             period = dt / self.rate if self.clock == "realtime" else None
             clock_every = max(1, round(1.0 / dt))  # the clock once per simulated second
             t0_wall = time.monotonic()
+            next_progress = t0_wall
             pending_truth = None  # (Truth, seq, stamp) of the last tick, sent during the next
             log(f"run '{run}': starting, {steps} ticks of {dt:g} s")
             for k in range(steps + 1):
@@ -478,6 +483,11 @@ class WorldNode:
                 if pending_truth is not None:  # tick k-1's truth, while the robots think
                     pub_truth.put(P.encode(*pending_truth))
                     pending_truth = None
+                if sent_at >= next_progress:  # the counts so far, for live views (hunt up's status)
+                    next_progress = sent_at + PROGRESS_S
+                    session.put(P.key_world(run, "progress"), P.encode(P.Stats(
+                        self.rejected, self.late, w.rejected_commands, math.nan, math.nan,
+                        sent_at - t0_wall, k), self.seq, now_ns))
                 if self.clock == "lockstep":
                     until = sent_at + self.deadline_s
                 else:
