@@ -146,7 +146,7 @@ def fake_run(monkeypatch):
     """Stand-in tools.sim / tools.metrics; returns the list of scenarios run."""
     calls = []
 
-    def run(scenario, progress=False):
+    def run(scenario, status=None):
         calls.append(scenario)
         return _FakeLog(scenario.run.steps)
 

@@ -217,6 +217,32 @@ def _live_args(p: argparse.ArgumentParser, what: str) -> None:
     )
 
 
+def _quiet_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help=f"no status line (default: when stderr is a terminal, one self-updating line of {what}, "
+        "redrawn 4 times a second; else the same as a plain line every 10 s of wall time)",
+    )
+
+
+def _status(args: argparse.Namespace, prefix: str):
+    """(StatusLine, StderrRelay or None) of a command: on a terminal the relay carries every
+    other stderr line (children included) around the line; --quiet: a disabled line."""
+    from tools.status import StatusLine, StderrRelay
+
+    if getattr(args, "quiet", False):
+        return StatusLine(enabled=False), None
+    if sys.stderr.isatty():
+        relay = StderrRelay() if prefix == "hunt up: " else None
+        if relay is None:
+            return StatusLine(sys.stderr, tty=True), None
+        status = StatusLine(sys.stderr, tty=True, fd=relay.term)
+        relay.start(status)
+        return status, relay
+    return StatusLine(sys.stderr, tty=False, prefix=prefix), None
+
+
 def _check_live(args: argparse.Namespace) -> None:
     """--live [HOST:]PORT parses and its port is free, else a UsageError (exit 2) before anything runs."""
     if getattr(args, "live", None) is None:
@@ -256,6 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _scenario_args(sim)
     _output_args(sim)
+    _quiet_arg(sim, "simulated time, robots, real-time factor and encirclement error")
     sim.set_defaults(func=cmd_sim)
 
     up = sub.add_parser(
@@ -283,6 +310,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--no-record", action="store_true",
                      help="do not start the recorder (default: record)")
     _live_args(up, " (from its recorder)")
+    _quiet_arg(up, "simulated time, live robots, real-time factor, late commands and encirclement error")
     up.add_argument("--no-auth", action="store_true",
                     help="run the router without authentication and access control, so agents from "
                     "another shell can join (default: every process gets its own random "
@@ -407,6 +435,7 @@ def _recording_parsers(sub) -> None:
     plot.add_argument("file", metavar="FILE.mcap", help="a recording of `hunt record` / `hunt up`")
     plot.add_argument("--out", metavar="DIR", required=True, help="directory of the PNGs (created)")
     plot.add_argument("--animate", action="store_true", help="also write DIR/run.gif (default: no GIF)")
+    _quiet_arg(plot, "--animate's frames done / total")
     plot.set_defaults(func=cmd_plot)
 
     mcap = sub.add_parser("mcap", help="MCAP file tools (recover)",
@@ -624,8 +653,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
     _warn_window(scenario)
     from tools.sim import run  # imported only once the scenario is valid
 
+    status, _ = _status(args, "hunt sim: ")
     start = time.perf_counter()
-    log = run(scenario, progress=sys.stderr.isatty())
+    try:
+        log = run(scenario, status=status)
+    finally:
+        status.close()
     wall_s = time.perf_counter() - start
     return _finish(args, scenario, log, wall_s)
 
@@ -657,7 +690,13 @@ def cmd_up(args: argparse.Namespace) -> int:
     _warn_window(scenario)
     from tools.launcher import up
 
-    status, log, extra = up(args, scenario)
+    line, relay = _status(args, "hunt up: ")
+    try:
+        status, log, extra = up(args, scenario, status=line if line.enabled else None)
+    finally:
+        line.close()
+        if relay is not None:
+            relay.stop()
     if log is None:
         return status or 1
     wall_s = extra.pop("wall_s")
@@ -731,7 +770,11 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from tools.report import plot
 
     try:
-        paths = plot(args.file, args.out, args.animate)
+        status, _ = _status(args, "hunt plot: ")
+        try:
+            paths = plot(args.file, args.out, args.animate, status=status)
+        finally:
+            status.close()
     except RecordingError as e:
         return _recording_error(e)
     except OSError as e:

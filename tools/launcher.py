@@ -243,9 +243,17 @@ class Collector:
         self.rejected = 0
         self._decoded = None  # ((len raw_truth, len raw_estimates), (truth, estimates))
         self.clock: P.Clock | None = None  # the latest clock message
+        self.watch = None  # a tools.status.RunWatch (the status line) or None
 
     def on_truth(self, sample) -> None:
-        self.raw_truth.append(sample.payload.to_bytes())
+        data = sample.payload.to_bytes()
+        self.raw_truth.append(data)
+        if self.watch is not None:
+            self.watch.on_truth(data)
+
+    def on_progress(self, sample) -> None:
+        if self.watch is not None:
+            self.watch.on_progress(sample.payload.to_bytes())
 
     def on_estimate(self, sample) -> None:
         self.raw_estimates.append(sample.payload.to_bytes())
@@ -573,8 +581,9 @@ def end_recorder(proc: subprocess.Popen | None, run_ok: bool) -> None:
         print("hunt: error: the recorder did not finish its file", file=sys.stderr)
 
 
-def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
-    """Run the processes; return (exit status, RunLog or None, extra summary fields)."""
+def up(args, sc: Scenario, status=None) -> tuple[int, RunLog | None, dict]:
+    """Run the processes; return (exit status, RunLog or None, extra summary fields).
+    `status`: a tools.status.StatusLine to keep up to date (None: none)."""
     listen = args.listen or f"tcp/127.0.0.1:{free_port()}"
     run = args.run or f"{sc.name}-{os.getpid()}-{int(time.time())}"
     print(f"hunt up: run '{run}', router on {listen}", file=sys.stderr, flush=True)
@@ -605,6 +614,14 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
     # ---- end of access control setup
     children = Children()
     collector = Collector()
+    if status is not None:
+        from tools.status import RunWatch
+
+        collector.watch = RunWatch(sc.run.duration_s, sc.control.R_t, tuple(sc.run.window_s))
+
+    def show_status() -> None:
+        if status is not None and status.due():
+            status.show(collector.watch.text(sc.run.robots, collector.clock))
     got_signal = []
     record = recording_path(args, sc)
     recorder = None
@@ -636,6 +653,8 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
             session.declare_subscriber(P.key_world(run, "clock"), collector.on_clock),
             session.declare_subscriber(P.key_world(run, "stats"), collector.on_stats),
         ]
+        if status is not None:
+            subs.append(session.declare_subscriber(P.key_world(run, "progress"), collector.on_progress))
         server.start()  # imports and the kernels, once for every agent, while the recorder starts
         if record is not None:
             recorder = children.spawn(
@@ -687,6 +706,7 @@ def up(args, sc: Scenario) -> tuple[int, RunLog | None, dict]:
                     agents[rid] = agent(rid)
                 elif rid in agents and agents[rid].poll() is None:
                     agents[rid].send_signal(signal.SIGTERM)  # the world removed it at its tick
+            show_status()
             time.sleep(0.01 if schedule.pending else 0.05)
         wall = time.monotonic() - t_launch
         world_ok = world.returncode == 0

@@ -529,11 +529,12 @@ def gif_ticks(k: int, stride: int | None = None, max_frames: int = MAX_GIF_FRAME
 
 
 def animate(log: RunLog, path_gif, fps: int = 10, stride: int | None = None,
-            max_frames: int = MAX_GIF_FRAMES) -> Path:
+            max_frames: int = MAX_GIF_FRAMES, status=None) -> Path:
     """GIF of the run: trails, car triangles by theta, the target star, the time.
 
     stride: ticks per frame (None -> as few as keep frames <= max_frames; a given stride is
-    widened to respect max_frames too). Returns the path written.
+    widened to respect max_frames too). status: a tools.status.StatusLine told the frames
+    done / total (None: nothing). Returns the path written.
     """
     path = Path(path_gif)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -585,5 +586,7 @@ def animate(log: RunLog, path_gif, fps: int = 10, stride: int | None = None,
             star.set_offsets([[log.target[k, XT], log.target[k, YT]]])
             title.set_text(f"t = {log.t[k]:6.1f} s   robots present: {rows.size}")
             writer.grab_frame()
+            if status is not None and status.due():
+                status.show(f"{path.name}: {f + 1}/{len(frames)} frames")
     return path
 

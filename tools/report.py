@@ -113,7 +113,7 @@ def warn_partial(data: RunData, path: str, prog: str = "hunt") -> None:
     print(text, file=sys.stderr)
 
 
-def plot(path: str, out_dir: str, animate: bool = False) -> list[Path]:
+def plot(path: str, out_dir: str, animate: bool = False, status=None) -> list[Path]:
     """The figures of `hunt sim --plots` (and with `animate` the GIF) from a recording."""
     from tools import plots
 
@@ -122,5 +122,5 @@ def plot(path: str, out_dir: str, animate: bool = False) -> list[Path]:
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     written = list(plots.write_figures(data.log, out_dir))
     if animate:
-        written.append(plots.animate(data.log, Path(out_dir) / "run.gif"))
+        written.append(plots.animate(data.log, Path(out_dir) / "run.gif", status=status))
     return written

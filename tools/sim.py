@@ -7,7 +7,6 @@ with function calls instead of Zenoh messages.
 
 from __future__ import annotations
 
-import sys
 import time
 from itertools import chain
 
@@ -140,8 +139,12 @@ def n_slots(sc: Scenario) -> int:
     return sc.run.robots + joins
 
 
-def run(sc: Scenario, progress: bool = False) -> RunLog:
-    """Run `sc` in this process and return its RunLog (K = steps + 1 rows)."""
+STATUS_EVERY = 10  # ticks between two looks at the status line's clock
+
+
+def run(sc: Scenario, status=None) -> RunLog:
+    """Run `sc` in this process and return its RunLog (K = steps + 1 rows). `status`: a
+    tools.status.StatusLine kept up to date (None: none)."""
     steps = sc.run.steps
     world = World(sc)
     brains: dict[int, Brain] = {}
@@ -154,6 +157,11 @@ def run(sc: Scenario, progress: bool = False) -> RunLog:
     next_id = sc.run.robots
     ev = 0
     t_wall = time.monotonic()
+    enc = None
+    if status is not None and status.enabled:
+        from tools.status import Encirclement, run_text
+
+        enc = Encirclement(sc.control.R_t, tuple(sc.run.window_s))
     for k in range(steps + 1):
         t = k * sc.run.dt_s
         while ev < len(events) and events[ev][0] <= t + 1e-9:
@@ -170,6 +178,12 @@ def run(sc: Scenario, progress: bool = False) -> RunLog:
                 del brains[robot]
                 log.membership.append({"t_s": t, "robot": robot, "event": "leave"})
         log.world_row(k, world)
+        if enc is not None:
+            enc.add(t, (world.target[0], world.target[2]), [(world.robots[i][0], world.robots[i][2]) for i in brains])
+            if k % STATUS_EVERY == 0 and status.due():
+                el = time.monotonic() - t_wall
+                status.show(run_text(t, sc.run.duration_s, len(brains), t / el if el > 0 else None, None,
+                                     enc.text(t)))
         senses = world.sense()
         commands, radios = {}, []
         for i in sorted(brains):
@@ -182,9 +196,4 @@ def run(sc: Scenario, progress: bool = False) -> RunLog:
         world.radio(radios)
         world.step(commands)
         log.tau_row(k, world)
-        if progress and k % 200 == 0:
-            el = time.monotonic() - t_wall
-            print(f"\r  t = {t:7.1f} s / {sc.run.duration_s:g} s  ({el:5.1f} s wall)", end="", file=sys.stderr)
-    if progress:
-        print(file=sys.stderr)
     return log.build()
