@@ -10,7 +10,8 @@
 #   router    zenoh router with authentication and the default-deny ACL of docs/SECURITY.md;
 #             --exit-after-run: it ends once the world said "done" and every participant left
 #   recorder  starts as root and drops to the owner of the runs/ folder (setpriv), so the
-#             recording belongs to whoever owns the clone's runs/
+#             recording belongs to whoever owns the clone's runs/; serves the live view
+#             (Foxglove WebSocket) on 127.0.0.1:${HUNT_LIVE_PORT:-8765} of the host
 #   world     waits for the recorder's token (nothing is lost), then for run.robots robots
 #   robot     scaled; each retries its join for up to 120 s; the world assigns the ids
 #   report    prints `hunt report` of the recording once world, recorder and router ended with
@@ -43,6 +44,8 @@
 #   HUNT_RUNS_DIR  host folder of the recordings, bind-mounted at /runs; default ./runs (in the
 #                  repository, so it exists owned by whoever cloned it)
 #   HUNT_IMAGE     the image; default huntswarm:latest
+#   HUNT_LIVE_PORT the host port of the live view, ws://127.0.0.1:PORT (loopback only); default
+#                  8765, the Foxglove app's default connection
 x-hunt: &hunt
   image: ${HUNT_IMAGE:-huntswarm:latest}
   build: .
@@ -97,9 +100,14 @@ services:
       HOME: /tmp
       HUNT_ZENOH_USER: recorder
       HUNT_ZENOH_PASSWORD_FILE: /run/secrets/recorder
+    # --live: the run live over the Foxglove WebSocket protocol (README "Watch a run live"); it
+    # listens on every address of its container, published on the host's loopback only
     command: >-
       record /runs/${HUNT_RUN:-compose}.mcap ${HUNT_SCENARIO:-hunt} ${HUNT_ARGS:-}
       --clock ${HUNT_CLOCK:-lockstep} --connect tcp/router:7447 --run ${HUNT_RUN:-compose}
+      --live 0.0.0.0:8765
+    ports:
+      - "127.0.0.1:${HUNT_LIVE_PORT:-8765}:8765"
     volumes:
       - secret-recorder:/run/secrets:ro
       - ${HUNT_RUNS_DIR:-./runs}:/runs

@@ -56,6 +56,14 @@ _names = itertools.count()
 pytestmark = [pytest.mark.integration, pytest.mark.slow]
 
 
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _compose_v2() -> bool:
     try:
         proc = subprocess.run(["docker", "compose", "version", "--short"], capture_output=True,
@@ -259,7 +267,8 @@ class Stack:
         self.cli = ["docker", "compose", "-p", self.project, "-f", str(REPO / "compose.yaml"),
                     *(a for f in files for a in ("-f", str(REPO / f)))]
         self.env = {**{k: v for k, v in os.environ.items() if not k.startswith(("HUNT_", "COMPOSE_"))},
-                    "HUNT_RUN": self.run_name, "HUNT_RUNS_DIR": str(runs), **env}
+                    "HUNT_RUN": self.run_name, "HUNT_RUNS_DIR": str(runs),
+                    "HUNT_LIVE_PORT": str(free_port()), **env}  # stacks side by side: a live port each
         self.image = os.environ.get("HUNT_IMAGE", "huntswarm:latest")
 
     @property
