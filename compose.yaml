@@ -58,6 +58,13 @@ x-ready: &ready
   timeout: 5s
   retries: 3
 
+# Two networks: the robots (and every service without its own list) are on `default` with
+# the router; the router, world and recorder are also on `core`. Robots reach the router and
+# nothing else, so the recorder's live view (the truth, unauthenticated) is out of their reach.
+networks:
+  default: {}
+  core: {}
+
 volumes:
   secret-users: {}     # the router's dictionary: every user and its password
   secret-world: {}
@@ -85,6 +92,7 @@ services:
       HUNT_READY: tcp:127.0.0.1:7447
     volumes:
       - secret-users:/run/secrets:ro
+    networks: [default, core]
     depends_on:
       init:
         condition: service_completed_successfully
@@ -101,13 +109,15 @@ services:
       HUNT_ZENOH_USER: recorder
       HUNT_ZENOH_PASSWORD_FILE: /run/secrets/recorder
     # --live: the run live over the Foxglove WebSocket protocol (README "Watch a run live"); it
-    # listens on every address of its container, published on the host's loopback only
+    # listens on every address of its container (network `core` only: no robot reaches it),
+    # published on the host's loopback only
     command: >-
       record /runs/${HUNT_RUN:-compose}.mcap ${HUNT_SCENARIO:-hunt} ${HUNT_ARGS:-}
       --clock ${HUNT_CLOCK:-lockstep} --connect tcp/router:7447 --run ${HUNT_RUN:-compose}
       --live 0.0.0.0:8765
     ports:
       - "127.0.0.1:${HUNT_LIVE_PORT:-8765}:8765"
+    networks: [core]
     volumes:
       - secret-recorder:/run/secrets:ro
       - ${HUNT_RUNS_DIR:-./runs}:/runs
@@ -128,6 +138,7 @@ services:
     command: >-
       world ${HUNT_SCENARIO:-hunt} ${HUNT_ARGS:-} --clock ${HUNT_CLOCK:-lockstep}
       --connect tcp/router:7447 --run ${HUNT_RUN:-compose} --start-timeout-s 120
+    networks: [core]
     volumes:
       - secret-world:/run/secrets:ro
       - ./scenarios:/scenarios:ro

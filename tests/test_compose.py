@@ -450,9 +450,8 @@ PROBE_S = 4.0  # s wall of spoofing and listening per probe
 
 
 def _probe(stack: Stack, user: str, *extra: str) -> dict:
-    """tests/compose_probe.py in a container on the stack's network with `user`'s secret volume only."""
-    (net,) = run(["docker", "network", "ls", "--format", "{{.Name}}", "--filter",
-                  f"label=com.docker.compose.project={stack.project}"], 30).stdout.split()
+    """tests/compose_probe.py in a container on the robots' network with `user`'s secret volume only."""
+    net = f"{stack.project}_default"  # the robots' (`core` holds router, world and recorder)
     out = run(["docker", "run", "--rm", "--network", net, "--entrypoint", "python3",
                "-v", f"{REPO / 'tests' / 'compose_probe.py'}:/probe.py:ro",
                "-v", f"{stack.volume('secret-' + user)}:/run/secrets:ro", stack.image, "/probe.py",
@@ -516,5 +515,39 @@ def test_compose_uses_your_own_credentials_with_the_secrets_dir_override(stack_f
     for u in ("world", "recorder", "robot"):
         assert _volume_file(stack.volume(f"secret-{u}"), u) == (secrets / u).read_text()
     assert stack.report()["robots"] == 4
+    stack.down()
+    stack.assert_gone()
+
+
+def test_compose_serves_the_live_view_on_the_host_loopback_only(stack_factory):
+    """The recorder's live view (README "Watch a run live"): published on 127.0.0.1 of the host
+    only; a Foxglove WebSocket client there gets the scene of the running hunt; a container on
+    the robots' network cannot reach it (it carries the truth)."""
+    sys.path.insert(0, str(REPO))
+    from tests.live_client import Decoder, LiveClient
+
+    stack = stack_factory(HUNT_ARGS="--duration 20", HUNT_CLOCK="realtime")
+    port = stack.env["HUNT_LIVE_PORT"]
+    stack.compose("up", "-d", "robot", timeout_s=START_TIMEOUT_S)
+    (recorder,) = stack.containers("recorder")
+    wait_for(lambda: "live view on ws://0.0.0.0:8765" in stack.logs(recorder), START_TIMEOUT_S, "the live view")
+    published = stack.compose("port", "recorder", "8765").stdout.split()
+    assert published == [f"127.0.0.1:{port}"], published
+    client = LiveClient(f"ws://127.0.0.1:{port}", topics=("/foxglove/scene",)).connect(timeout_s=30)
+    wait_for(lambda: len(client.of("/foxglove/scene")) >= 40, START_TIMEOUT_S, "40 scene updates")
+    client.close()
+    ids = {e["id"] for e in Decoder(client.channel("/foxglove/scene")).validate(client.of("/foxglove/scene")[-1].data)["entities"]}
+    assert ids == {"robot/0", "robot/1", "robot/2", "robot/3", "target"}, ids
+    # from the robots' network: the name does not resolve, or nothing answers
+    code = ("import socket, sys\n"
+            "try:\n    socket.create_connection(('recorder', 8765), timeout=3).close()\n"
+            "except OSError as e:\n    print('unreachable', e); sys.exit(0)\n"
+            "print('reached'); sys.exit(1)\n")
+    probe = run(["docker", "run", "--rm", "--network", f"{stack.project}_default", "--entrypoint", "python3",
+                 stack.image, "-c", code], 60, check=False)
+    assert probe.returncode == 0, probe.stdout + probe.stderr
+    (world,) = stack.containers("world")
+    status = run(["docker", "wait", world], END_TIMEOUT_S).stdout.strip()
+    assert status == "0", stack.logs(world)[-3000:]
     stack.down()
     stack.assert_gone()
