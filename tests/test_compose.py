@@ -266,10 +266,10 @@ class Stack:
         self.runs = runs
         self.cli = ["docker", "compose", "-p", self.project, "-f", str(REPO / "compose.yaml"),
                     *(a for f in files for a in ("-f", str(REPO / f)))]
-        self.env = {**{k: v for k, v in os.environ.items() if not k.startswith(("HUNT_", "COMPOSE_"))},
-                    "HUNT_RUN": self.run_name, "HUNT_RUNS_DIR": str(runs),
-                    "HUNT_LIVE_PORT": str(free_port()), **env}  # stacks side by side: a live port each
         self.image = os.environ.get("HUNT_IMAGE", "huntswarm:latest")
+        self.env = {**{k: v for k, v in os.environ.items() if not k.startswith(("HUNT_", "COMPOSE_"))},
+                    "HUNT_RUN": self.run_name, "HUNT_RUNS_DIR": str(runs), "HUNT_IMAGE": self.image,
+                    "HUNT_LIVE_PORT": str(free_port()), **env}  # stacks side by side: a live port each
 
     @property
     def recording(self) -> Path:
