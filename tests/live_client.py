@@ -65,7 +65,8 @@ class LiveClient:
                     raise AssertionError(f"no live server on {self.url} within {timeout_s:g} s") from None
                 time.sleep(0.05)
         # entered as a context manager (websockets >= 17.1 warns otherwise); close() leaves it
-        self.ws = connect(self.url, sock=sock, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=10).__enter__()
+        self.ws = connect(self.url, sock=sock, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=10,
+                          ping_interval=None).__enter__()  # a stalled client stays connected
         assert self.ws.subprotocol == SUBPROTOCOL, self.ws.subprotocol
         wanted = None if self.topics is None else set(self.topics)
         while True:  # serverInfo, then advertise (possibly several); subscribe once all wanted are in
