@@ -211,9 +211,9 @@ class LiveServer:
         if m is None:
             return
         if isinstance(msg, P.Truth) and key == m.truth_key:
-            c = self._chans[LIVE_TOPIC]
+            c = self._chans.get(LIVE_TOPIC)
             m.on_truth(msg)  # the window's RMS needs every tick, sent or not
-            if c.channel.has_sinks() and c.limit.allow(log_time_ns, self._clock()):
+            if c is not None and c.channel.has_sinks() and c.limit.allow(log_time_ns, self._clock()):
                 c.channel.log(json.dumps(m.row(msg, log_time_ns)).encode(), log_time=max(0, int(log_time_ns)))
                 c.sent += 1
         elif isinstance(msg, P.Estimate):
