@@ -39,7 +39,8 @@ class Received:
 @dataclass
 class LiveClient:
     url: str
-    topics: tuple[str, ...] | None = None  # subscribe to these (None: every advertised one)
+    topics: tuple[str, ...] | None = None  # subscribe to these (None: every one advertised
+    # before connect() returns, and, while reading, every one advertised later)
     read: bool = True  # False: subscribe, then never read again (a stalled client)
     rcvbuf: int | None = None  # SO_RCVBUF of the socket (small: a stall fills it fast)
     server_info: dict | None = None
@@ -70,7 +71,11 @@ class LiveClient:
         assert self.ws.subprotocol == SUBPROTOCOL, self.ws.subprotocol
         wanted = None if self.topics is None else set(self.topics)
         while True:  # serverInfo, then advertise (possibly several); subscribe once all wanted are in
-            msg = json.loads(self.ws.recv(timeout=10))
+            try:
+                msg = json.loads(self.ws.recv(timeout=max(1.0, t_end - time.monotonic())))
+            except TimeoutError:
+                have = sorted(c["topic"] for c in self.channels.values())
+                raise AssertionError(f"{self.url} advertised {have}, not all of {self.topics}") from None
             if msg["op"] == "serverInfo":
                 self.server_info = msg
             elif msg["op"] == "advertise":
@@ -79,14 +84,25 @@ class LiveClient:
                 have = {c["topic"] for c in self.channels.values()}
                 if wanted is None or wanted <= have:
                     break
-        ids = [cid for cid, c in self.channels.items() if wanted is None or c["topic"] in wanted]
-        self.subs = {n + 1: cid for n, cid in enumerate(ids)}
-        self.ws.send(json.dumps({"op": "subscribe",
-                                 "subscriptions": [{"id": s, "channelId": c} for s, c in self.subs.items()]}))
+        self._subscribe_new()
         if self.read:
             self.thread = threading.Thread(target=self._reader, daemon=True)
             self.thread.start()
         return self
+
+    def _subscribe_new(self) -> None:
+        """Subscribe to every wanted channel advertised and not subscribed yet."""
+        wanted = None if self.topics is None else set(self.topics)
+        have = set(self.subs.values())
+        new = [cid for cid, c in self.channels.items()
+               if cid not in have and (wanted is None or c["topic"] in wanted)]
+        if not new:
+            return
+        first = max(self.subs, default=0) + 1
+        subs = {first + n: cid for n, cid in enumerate(new)}
+        self.subs.update(subs)
+        self.ws.send(json.dumps({"op": "subscribe",
+                                 "subscriptions": [{"id": s, "channelId": c} for s, c in subs.items()]}))
 
     def _reader(self) -> None:
         try:
@@ -94,9 +110,10 @@ class LiveClient:
                 frame = self.ws.recv()
                 if isinstance(frame, str):
                     msg = json.loads(frame)
-                    if msg.get("op") == "advertise":
+                    if msg.get("op") == "advertise":  # channels made after we connected
                         for ch in msg["channels"]:
                             self.channels[ch["id"]] = ch
+                        self._subscribe_new()
                     continue
                 self._binary(frame)
         except ConnectionClosed:

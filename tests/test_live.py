@@ -15,6 +15,7 @@ import re
 import socket
 import subprocess
 import sys
+import threading
 import time
 
 import numpy as np
@@ -37,6 +38,8 @@ RECORDER_MAX_LAG_S = 1.0  # the recorder's receive -> written, at most, with the
 # that held the recorder or ate the CPU would show far more
 LATE_MAX_FRACTION = 0.25
 RUN_TIMEOUT_S = 120.0
+# the recording's Foxglove channels and the live numbers
+TOPICS = ("/foxglove/scene", "/foxglove/tf", "/foxglove/trails", "/foxglove/estimates", "/foxglove/log", L.LIVE_TOPIC)
 
 
 # ------------------------------------------------------------------ pieces, no process
@@ -110,6 +113,34 @@ def test_stalled_and_vanished_clients_never_block_the_server():
         server.stop()
 
 
+def test_a_client_connected_before_the_channels_exist_gets_them():
+    """The recorder starts its server before it declares its channels (it binds first, so a port
+    in use fails before anything else): clients already there are told of them and subscribe."""
+    server = L.LiveServer(port=0).start()
+    try:
+        box = {}
+        early = threading.Thread(target=lambda: box.setdefault("c", LiveClient(server.url, topics=("/b",)).connect()))
+        early.start()  # connected before any channel; waits for /b
+        time.sleep(0.3)
+        server.channel("/a", "a", "jsonschema", b'{"type": "object"}', "json")
+        every = LiveClient(server.url).connect()  # /a now, /b when it comes
+        server.channel("/b", "b", "jsonschema", b'{"type": "object"}', "json")
+        early.join(10)
+        waited = box["c"]
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and not (every.of("/a") and every.of("/b") and waited.of("/b")):
+            now = time.time_ns()
+            server.log("/a", b'{"a": 1}', now)
+            server.log("/b", b'{"b": 1}', now)
+            time.sleep(0.06)
+        assert every.of("/a") and every.of("/b"), every.channels
+        assert waited.of("/b") and not waited.of("/a")
+        every.close()
+        waited.close()
+    finally:
+        server.stop()
+
+
 # ------------------------------------------------------------------ a real run
 
 
@@ -130,8 +161,9 @@ def test_live_view_of_a_realtime_run(tmp_path):
                          "--set", 'schedule.events=[[3.0, "leave", 1], [4.0, "join", 0]]',
                          "--live", str(port), "--record", str(rec), "--json")
         url = f"ws://127.0.0.1:{port}"
-        reader = LiveClient(url).connect(timeout_s=60)
-        stalled = LiveClient(url, read=False, rcvbuf=4096).connect()
+        # the server is up before the recorder declares its channels: wait for all of them
+        reader = LiveClient(url, topics=TOPICS).connect(timeout_s=60)
+        stalled = LiveClient(url, topics=TOPICS, read=False, rcvbuf=4096).connect()
         gone = LiveClient(url, topics=(L.LIVE_TOPIC,), read=False).connect()
         time.sleep(1.0)
         gone.vanish()
@@ -145,8 +177,7 @@ def test_live_view_of_a_realtime_run(tmp_path):
 
     # the advertised channels: the recording's Foxglove channels and the live numbers
     topics = {c["topic"] for c in reader.channels.values()}
-    assert {"/foxglove/scene", "/foxglove/tf", "/foxglove/trails", "/foxglove/estimates", "/foxglove/log",
-            L.LIVE_TOPIC} <= topics
+    assert set(TOPICS) <= topics
     scene_dec = Decoder(reader.channel("/foxglove/scene"))
     live_dec = Decoder(reader.channel(L.LIVE_TOPIC))
     k_of = {}  # log time -> tick, from the live numbers (the same log time as that tick's scene)
