@@ -1,6 +1,6 @@
 """Live-view benchmark of issue 13: what does `--live` cost the recorder and the run?
 
-    python3 -m benchmarks.bench_live [--robots 32] [--duration 30] [--json FILE]
+    python3 -m benchmarks.bench_live [--robots 32] [--duration 30] [--repeat 1] [--json FILE]
 
 Three realtime `hunt up` runs of the same scenario and seed, one after the other:
   off      no --live;
@@ -54,7 +54,18 @@ def one(mode: str, robots: int, duration: float, tmp: Path) -> dict:
         if mode == "clients":
             url = f"ws://127.0.0.1:{port}"
             clients = [LiveClient(url).connect(timeout_s=120), LiveClient(url, read=False, rcvbuf=4096).connect()]
-        out, _ = up.communicate(timeout=duration * 4 + 300)
+        try:
+            out, _ = up.communicate(timeout=duration * 4 + 120)
+        except subprocess.TimeoutExpired:
+            tree = subprocess.run(["ps", "-o", "pid,ppid,stat,etime,time,args", "--ppid", str(up.pid)],
+                                  capture_output=True, text=True).stdout
+            up.terminate()
+            try:
+                up.wait(60)
+            except subprocess.TimeoutExpired:
+                up.kill()
+            raise SystemExit(f"{mode}: hunt up did not end; its children:\n{tree}\n"
+                             f"{(tmp / f'{mode}.err').read_text()[-3000:]}") from None
     for c in clients:
         c.close()
     if up.returncode != 0:
@@ -84,11 +95,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--robots", type=int, default=32)
     ap.add_argument("--duration", type=float, default=30.0)
+    ap.add_argument("--repeat", type=int, default=1, help="rounds of the three runs, interleaved (default: 1)")
     ap.add_argument("--json", metavar="FILE")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-live-") as tmp:
-        for mode in ("off", "idle", "clients"):
+        for mode in ("off", "idle", "clients") * args.repeat:
             load = os.getloadavg()[0]
             row = one(mode, args.robots, args.duration, Path(tmp))
             row["load_before"] = round(load, 2)

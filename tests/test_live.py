@@ -108,6 +108,9 @@ def test_stalled_and_vanished_clients_never_block_the_server():
         assert len(stalled.got) < n // 2, "the stalled client was not dropped for: the server queued for it"
         assert reader.error is None, reader.error
         reader.close()
+        t = time.perf_counter()
+        server.stop()  # foxglove-sdk's own stop would wait for the stalled client for ever
+        assert time.perf_counter() - t < L.STOP_TIMEOUT_S + 1.0
         stalled.close()
     finally:
         server.stop()

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -40,6 +41,7 @@ BURST = 3  # frames a channel may send back to back after a quiet spell
 LOG_BURST = 64  # the same for a log channel: start-up lines come in bursts (32 robots join)
 LOG_SCHEMAS = ("foxglove.Log",)
 BACKLOG = 128  # messages queued per client before its oldest are dropped (foxglove-sdk)
+STOP_TIMEOUT_S = 1.0  # s, the clients' graceful close at the end, at most
 LIVE_TOPIC = "/live/metrics"
 LIVE_SCHEMA = "huntswarm.LiveMetrics"
 _ROBOT_ROW = {
@@ -166,10 +168,18 @@ class LiveServer:
         host = f"[{self.host}]" if ":" in self.host else self.host
         return f"ws://{host}:{self.port}"
 
-    def stop(self) -> None:
-        if self._server is not None:
-            self._server.stop()
-            self._server = None
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> bool:
+        """Stop serving; False if a client did not close within timeout_s. foxglove-sdk's stop()
+        waits for every client to close gracefully, which a client that stopped reading never
+        does: it waits in a thread, and the process exit (foxglove's atexit shutdown of its
+        runtime) drops what is left."""
+        server, self._server = self._server, None
+        if server is None:
+            return True
+        t = threading.Thread(target=server.stop, name="live-stop", daemon=True)
+        t.start()
+        t.join(timeout_s)
+        return not t.is_alive()
 
     # ------------------------------------------------------------ channels
     def channel(self, topic: str, schema_name: str, schema_encoding: str, schema_data: bytes,

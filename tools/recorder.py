@@ -321,5 +321,5 @@ def main(args, scenario: Scenario | None) -> int:
     try:
         return rec.serve()
     finally:
-        if live is not None:
-            live.stop()
+        if live is not None and not live.stop():
+            log("a live client did not close in time (it stopped reading); it is cut off")
