@@ -12,8 +12,12 @@ Life of the recorder:
   4. ends `grace_s` after the world's Clock says "done" (trailing estimates and stats), or
      after the world's liveliness token vanished, or on SIGTERM/SIGINT: then it writes what it
      has received, the end metadata and the summary, and prints the path and counts on stderr.
+With `--live [HOST:]PORT` it also serves the run over the Foxglove WebSocket protocol
+(tools/live.py): the bytes of every Foxglove channel it writes, teed as written, and the
+live-only /live/metrics; the server binds before anything else starts.
 Exit status: 0 a complete file, 1 the file could not be written (it is then cut short:
-`hunt mcap recover` keeps every complete chunk), 4 no router.
+`hunt mcap recover` keeps every complete chunk), 2 the live view's address cannot be served,
+4 no router.
 """
 
 from __future__ import annotations
