@@ -14,7 +14,7 @@ line) and applies a default-deny ACL built here from the user names alone:
                 the join queryable world/join/*, replies  liveliness of alive/robot/* and
                 liveliness token world/alive              recorder/alive
     recorder    nothing but its token recorder/alive      every key and token of the run
-    launcher    nothing                                   world/{truth,clock,stats},
+    launcher    nothing                                   world/{truth,clock,stats,progress},
                                                           robot/*/estimate, recorder/alive
     router      everything of the run, both ways: another router of the mesh (its link carries
                 what the clients behind it may send and receive; each router enforces the
@@ -153,7 +153,8 @@ def _recorder_rules(p: str) -> list[dict]:
 
 
 def _launcher_rules(p: str) -> list[dict]:
-    seen = [f"{p}/world/truth", f"{p}/world/clock", f"{p}/world/stats", f"{p}/robot/*/estimate"]
+    seen = [f"{p}/world/truth", f"{p}/world/clock", f"{p}/world/stats", f"{p}/world/progress",
+            f"{p}/robot/*/estimate"]
     return [
         _rule("launcher-sub", IN, ("declare_subscriber",), seen),
         _rule("launcher-recv", OUT, ("put",), seen),

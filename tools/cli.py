@@ -193,6 +193,79 @@ def _clock_args(p: argparse.ArgumentParser) -> None:
     )
 
 
+LIVE_DEFAULT = "127.0.0.1:8765"  # tools.live.DEFAULT, the Foxglove app's default connection
+
+
+def _live_args(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--live",
+        metavar="[HOST:]PORT",
+        nargs="?",
+        const=LIVE_DEFAULT,
+        default=None,
+        help=f"serve the run live{what} over the Foxglove WebSocket protocol on HOST:PORT "
+        f"(HOST default 127.0.0.1; --live alone: {LIVE_DEFAULT}, the Foxglove app's default "
+        "connection): the recording's scene, transforms and log channels plus /live/metrics "
+        "(distances, encirclement and estimate errors, late commands); a port in use is an "
+        "error before anything starts (default: off)",
+    )
+    p.add_argument(
+        "--live-rate",
+        type=float,
+        default=20.0,
+        metavar="HZ",
+        help="with --live: at most HZ ticks a second per channel (the messages of one tick "
+        "count once; deletions always pass), the rest dropped, never queued (default: 20)",
+    )
+
+
+def _quiet_arg(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help=f"no status line (default: when stderr is a terminal, one self-updating line of {what}, "
+        "redrawn 4 times a second; else the same as a plain line every 10 s of wall time)",
+    )
+
+
+def _status(args: argparse.Namespace, prefix: str):
+    """(StatusLine, StderrRelay or None) of a command: on a terminal the relay carries every
+    other stderr line (children included) around the line; --quiet: a disabled line."""
+    from tools.status import StatusLine, StderrRelay
+
+    if getattr(args, "quiet", False):
+        return StatusLine(enabled=False), None
+    if sys.stderr.isatty():
+        relay = StderrRelay() if prefix == "hunt up: " else None
+        if relay is None:
+            return StatusLine(sys.stderr, tty=True), None
+        status = StatusLine(sys.stderr, tty=True, fd=relay.term)
+        relay.start(status)
+        return status, relay
+    return StatusLine(sys.stderr, tty=False, prefix=prefix), None
+
+
+def _check_live(args: argparse.Namespace) -> None:
+    """--live [HOST:]PORT parses and its port is free, else a UsageError (exit 2) before anything runs."""
+    if getattr(args, "live", None) is None:
+        return
+    _positive("--live-rate", args.live_rate)
+    from tools.launcher import port_in_use
+    from tools.live import parse_address
+
+    try:
+        host, port = parse_address(args.live)
+    except ValueError as e:
+        raise UsageError(f"--live: {e}") from None
+    shown = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+    try:
+        busy = port != 0 and port_in_use(f"tcp/{shown}")
+    except OSError as e:
+        raise UsageError(f"--live {shown}: cannot listen there ({e.strerror or e})") from None
+    if busy:
+        raise UsageError(f"--live {shown}: address in use (another live view? pick a PORT with --live PORT)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(
         prog=PROG,
@@ -211,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _scenario_args(sim)
     _output_args(sim)
+    _quiet_arg(sim, "simulated time, robots, real-time factor and encirclement error")
     sim.set_defaults(func=cmd_sim)
 
     up = sub.add_parser(
@@ -237,6 +311,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rec.add_argument("--no-record", action="store_true",
                      help="do not start the recorder (default: record)")
+    _live_args(up, " (from its recorder)")
+    _quiet_arg(up, "simulated time, live robots, real-time factor, late commands and encirclement error")
     up.add_argument("--no-auth", action="store_true",
                     help="run the router without authentication and access control, so agents from "
                     "another shell can join (default: every process gets its own random "
@@ -390,6 +466,7 @@ def _recording_parsers(sub) -> None:
     record.add_argument("--flush-interval-s", type=float, default=1.0, metavar="S",
                         help="close a chunk at the latest S seconds after its first message, so a "
                         "killed recorder loses at most that much (default: 1.0)")
+    _live_args(record, "")
     record.set_defaults(func=cmd_record)
 
     report = sub.add_parser(
@@ -410,6 +487,7 @@ def _recording_parsers(sub) -> None:
     plot.add_argument("file", metavar="FILE.mcap", help="a recording of `hunt record` / `hunt up`")
     plot.add_argument("--out", metavar="DIR", required=True, help="directory of the PNGs (created)")
     plot.add_argument("--animate", action="store_true", help="also write DIR/run.gif (default: no GIF)")
+    _quiet_arg(plot, "--animate's frames done / total")
     plot.set_defaults(func=cmd_plot)
 
     mcap = sub.add_parser("mcap", help="MCAP file tools (recover)",
@@ -627,8 +705,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
     _warn_window(scenario)
     from tools.sim import run  # imported only once the scenario is valid
 
+    status, _ = _status(args, "hunt sim: ")
     start = time.perf_counter()
-    log = run(scenario, progress=sys.stderr.isatty())
+    try:
+        log = run(scenario, status=status)
+    finally:
+        status.close()
     wall_s = time.perf_counter() - start
     return _finish(args, scenario, log, wall_s)
 
@@ -652,12 +734,21 @@ def cmd_up(args: argparse.Namespace) -> int:
         except AclError as e:
             raise UsageError(f"--run: {e} (or use --no-auth)") from None
     _check_outputs(args)
+    if args.live is not None and args.no_record:
+        raise UsageError("--live needs the recorder, which serves it (drop --no-record)")
+    _check_live(args)
     if not args.no_record and not args.record:  # the default runs/<time>-<scenario>.mcap
         _writable_dir("the recordings folder", "runs")
     _warn_window(scenario)
     from tools.launcher import up
 
-    status, log, extra = up(args, scenario)
+    line, relay = _status(args, "hunt up: ")
+    try:
+        status, log, extra = up(args, scenario, status=line if line.enabled else None)
+    finally:
+        line.close()
+        if relay is not None:
+            relay.stop()
     if log is None:
         return status or 1
     wall_s = extra.pop("wall_s")
@@ -703,6 +794,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     if not (args.grace_s >= 0 and math.isfinite(args.grace_s)):
         raise UsageError(f"--grace-s must be >= 0, got {args.grace_s}")
     _positive("--flush-interval-s", args.flush_interval_s)
+    _check_live(args)
     _apply_credentials(args)
     from tools.recorder import main as record_main
 
@@ -731,7 +823,11 @@ def cmd_plot(args: argparse.Namespace) -> int:
     from tools.report import plot
 
     try:
-        paths = plot(args.file, args.out, args.animate)
+        status, _ = _status(args, "hunt plot: ")
+        try:
+            paths = plot(args.file, args.out, args.animate, status=status)
+        finally:
+            status.close()
     except RecordingError as e:
         return _recording_error(e)
     except OSError as e:

@@ -18,12 +18,17 @@ Life of the recorder:
   4. ends `grace_s` after the world's Clock says "done" (trailing estimates and stats), or
      after the world's liveliness token vanished, or on SIGTERM/SIGINT: then it writes what it
      has received, the end metadata and the summary, and prints the path and counts on stderr.
+With `--live [HOST:]PORT` it also serves the run over the Foxglove WebSocket protocol
+(tools/live.py): the bytes of every Foxglove channel it writes, teed as written, and the
+live-only /live/metrics; the server binds before anything else starts.
 Exit status: 0 a complete file, 1 the file could not be written (it is then cut short:
-`hunt mcap recover` keeps every complete chunk), 4 no router.
+`hunt mcap recover` keeps every complete chunk), 2 the live view's address cannot be served,
+4 no router.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import queue
 import signal
@@ -71,8 +76,9 @@ class Recorder:
     def __init__(self, path: str, run: str, connect: str, scenario: Scenario | None, clock: str | None,
                  grace_s: float = GRACE_S, flush_interval_s: float = M.FLUSH_INTERVAL_S,
                  max_queue: int = MAX_QUEUE, max_queue_bytes: int = MAX_QUEUE_BYTES,
-                 max_age_s: float = MAX_AGE_S):
+                 max_age_s: float = MAX_AGE_S, live=None):
         self.path, self.run, self.connect = path, run, connect
+        self.live = live  # None, or the tools.live.LiveServer the Foxglove channels are teed into
         self.scenario, self.clock = scenario, clock
         self.grace_s, self.flush_interval_s = grace_s, flush_interval_s
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -137,6 +143,8 @@ class Recorder:
         for topic, ch in F.CHANNELS.items():
             w.schema(ch.schema_name, ch.schema_data, ch.schema_encoding)
             self._fox[topic] = w.channel(topic, ch.schema_name, encoding=ch.message_encoding)
+            if self.live is not None:  # the same channel, live: what the file says it holds
+                self.live.channel(topic, ch.schema_name, ch.schema_encoding, ch.schema_data, ch.message_encoding)
         # a first message closes the first chunk (the Foxglove schemas) at once
         self._note(f"recording run '{self.run}' to {self.path}")
         w.flush()
@@ -171,12 +179,16 @@ class Recorder:
         self._last_log_ns = max(self._last_log_ns, log_ns)
         self.counts[schema] += 1
 
-    def _write_fox(self, topic: str, data: bytes, log_ns: int, pub_ns: int, seq: int = 0) -> None:
+    def _write_fox(self, topic: str, data: bytes, log_ns: int, pub_ns: int, seq: int = 0,
+                   keep: bool = False) -> None:
         """The one way into the file of every Foxglove channel's message: `data` is the encoded
-        message (F.CHANNELS[topic] says how), written as it is."""
+        message (F.CHANNELS[topic] says how), written as it is, and teed to the live view
+        (`keep`: it must pass the live rate limit, e.g. a scene update that deletes robots)."""
         cid = self._fox[topic]
         self.writer.message(cid, log_ns, data, pub_ns, self._sequence(cid, seq))
         self._last_log_ns = max(self._last_log_ns, log_ns)
+        if self.live is not None:
+            self.live.log(topic, data, log_ns, keep=keep)
         self.counts[F.TOPICS[topic]] += 1
 
     def handle(self, item) -> None:
@@ -218,10 +230,15 @@ class Recorder:
             return
         pub_ns = stamp if stamp > 0 else log_ns
         self._write_raw(key, P.schema_name(msg), data, log_ns, pub_ns, seq)
+        if self.live is not None:  # the live-only numbers (not recorded)
+            self.live.on_message(key, msg, log_ns)
         if isinstance(msg, P.Truth):
             if key == self._keys["truth"]:
+                # a tick whose robots changed (a scene update that deletes or adds robots)
+                # always reaches the live view, whatever its rate limit
+                changed = self.scene.live != set(msg.robots)
                 for topic, fox in self.scene.on_truth(msg, pub_ns):
-                    self._write_fox(topic, fox, log_ns, pub_ns)
+                    self._write_fox(topic, fox, log_ns, pub_ns, keep=changed)
         elif isinstance(msg, P.Estimate):
             if P.robot_from_key(key) == msg.robot:
                 self.scene.on_estimate(msg)
@@ -342,12 +359,43 @@ class Recorder:
               f"ended: {self.ended_by}", file=sys.stderr, flush=True)
 
 
+EXIT_LIVE = 2  # the live view's address cannot be served (in use): nothing was started
+
+
+def start_live(address: str | None, rate_hz: float, scenario: Scenario | None, run: str):
+    """The live server of `--live [HOST:]PORT` (None without it); LiveError if it cannot bind."""
+    if address is None:
+        return None
+    from tools import live as L
+
+    host, port = L.parse_address(address)
+    server = L.LiveServer(host, port, rate_hz).start()
+    if scenario is not None:
+        server.watch(scenario.control.R_t, tuple(scenario.run.window_s), run)
+    else:
+        server.watch(5.0, (math.inf, math.inf), run)
+    log(f"live view on {server.url} (Foxglove app: open connection, Foxglove WebSocket, that URL)")
+    return server
+
+
 def main(args, scenario: Scenario | None) -> int:
-    rec = Recorder(args.file, args.run, args.connect, scenario, args.clock, args.grace_s, args.flush_interval_s)
+    from tools.live import LiveError
+
+    try:
+        live = start_live(getattr(args, "live", None), getattr(args, "live_rate", 20.0), scenario, args.run)
+    except LiveError as exc:
+        log(f"error: {exc}")
+        return EXIT_LIVE
+    rec = Recorder(args.file, args.run, args.connect, scenario, args.clock, args.grace_s, args.flush_interval_s,
+                   live=live)
 
     def _stop(signum, frame):
         rec.stop.set()
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
-    return rec.serve()
+    try:
+        return rec.serve()
+    finally:
+        if live is not None and not live.stop():
+            log("a live client did not close in time (it stopped reading); it is cut off")
