@@ -111,6 +111,10 @@ class Brain:
         if R_R is None:  # c.R_R_for depends on the group size only (params are frozen)
             R_R = self._R_R[n_group] = c.R_R_for(sc.run.mode, n_group)
         q_dd_d = control.desired_acceleration(rel_team, x_it, a_t, R_R, c)
+        if c.safety and sense.proximity:  # the safety layer (ours): nothing near, no effect
+            push = control.safety_acceleration(sense.proximity, sense.theta, own_vel, c, rp)
+            if push is not None:
+                q_dd_d = (q_dd_d[0] + push[0], q_dd_d[1] + push[1])
         if c.desired_velocity == "integrated":
             base = own_vel if self.q_d_d is None else self.q_d_d
         else:

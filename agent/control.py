@@ -99,6 +99,52 @@ def desired_acceleration(
     return ax, ay
 
 
+def safety_acceleration(proximity, theta: float, own_vel, c: ControlParams, r: RobotParams):
+    """The safety layer (ours, issue 14): an acceleration away from what the proximity sensor
+    sees, or None when no return is within control.safety_clearance_m of the own footprint
+    (then the caller leaves q_dd_d untouched: the paper's law, bit for bit).
+
+    proximity: (range, bearing) returns relative to the own centre (inertial axes, as
+    Sense.proximity). For a return at p, c = its signed distance to the own footprint (an
+    L x robot.width_m rectangle along theta), n the unit vector from the footprint's
+    nearest point to p and w = 1 - c / d_s > 0; the return adds
+        -k_s w n                      (push away, k_s = safety_gain)
+        -k_b w max(0, v . n) n        (brake the own velocity towards it, k_b = safety_brake).
+    """
+    d_s = c.safety_clearance_m
+    hl, hw = r.d, 0.5 * r.width_m
+    ct, st = math.cos(theta), math.sin(theta)
+    ax = ay = 0.0
+    hit = False
+    for rho, psi in proximity:
+        if rho - hl - hw >= d_s and rho >= d_s + math.hypot(hl, hw):
+            continue  # farther than d_s from any point of the own footprint
+        px, py = rho * math.cos(psi), rho * math.sin(psi)
+        u = px * ct + py * st  # the return in body axes
+        v = py * ct - px * st
+        eu, ev = abs(u) - hl, abs(v) - hw
+        if eu > 0.0 or ev > 0.0:
+            qu, qv = max(-hl, min(hl, u)), max(-hw, min(hw, v))
+            gu, gv = u - qu, v - qv
+            clearance = math.hypot(gu, gv)
+        else:  # inside the own footprint (noise): push along the line from the centre
+            gu, gv = u, v
+            clearance = max(eu, ev)
+        if clearance >= d_s:
+            continue
+        g = math.hypot(gu, gv)
+        if g == 0.0:
+            continue
+        nx, ny = (gu * ct - gv * st) / g, (gu * st + gv * ct) / g  # back to inertial axes
+        w = 1.0 - clearance / d_s
+        vn = own_vel[0] * nx + own_vel[1] * ny
+        a = c.safety_gain * w + (c.safety_brake * w * vn if vn > 0.0 else 0.0)
+        ax -= a * nx
+        ay -= a * ny
+        hit = True
+    return (ax, ay) if hit else None
+
+
 def torques(
     theta: float,
     v: float,

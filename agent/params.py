@@ -36,6 +36,11 @@ interpretation ledger). Derived quantities are properties, never stored defaults
 | D          | radio.delay_ticks     | extra delivery delay of every packet      | ticks (dt)| ours (faults) |
 | R_max      | radio.max_range_m     | no reception beyond this sender distance  | m         | ours (faults) |
 | -          | radio.partitions      | (t0, t1, side A, side B): A and B deaf to each other | s, ids | ours (faults) |
+| W          | robot.width_m         | car footprint width (L x W rectangle)     | m         | ours (bodies) |
+| r_t        | target.radius_m       | target footprint radius (disc)            | m         | ours (bodies) |
+| -          | contact.response      | stop (inelastic halt at first touch) / none | -       | ours (bodies) |
+| R_p        | sensors.proximity_radius_m | proximity sensor range                | m         | ours (bodies) |
+| d_s, k_s, k_b | control.safety_*   | safety layer clearance, push, brake       | m, m/s^2, 1/s | ours (bodies) |
 """
 
 from __future__ import annotations
@@ -74,6 +79,7 @@ class RobotParams:
     rho: float = 0.2  # s, Table 1
     steer_limit: float = math.pi / 2  # rad, Section 2: -pi/2 <= Phi <= pi/2
     steering_stop: bool = True  # ours: mechanical stop at +-steer_limit (paper: none)
+    width_m: float = 1.0  # m, footprint width: a car is an L x width_m rectangle about its centre (ours: the paper gives none)
 
     @property
     def L(self) -> float:  # noqa: N802 - paper symbol
@@ -92,6 +98,7 @@ class TargetParams:
     c_t: float = 1.0  # N s/m
     k_t: float = 1.0  # N m
     sigma_t: float = 0.05  # N sqrt(s): white force noise injected by the world
+    radius_m: float = 0.5  # m, footprint: the target is a disc of this radius (ours: the paper's target is a point)
 
 
 @dataclass(frozen=True)
@@ -128,6 +135,11 @@ class ControlParams:
     brake_time_s: float = 0.5  # s: v_dot >= -v / brake_time_s when forward_only
     turn_threshold: float = 2.5  # m/s: a reference behind faster than this -> turn round
     turn_speed: float = 0.5  # m/s: forward speed while turning round at full lock
+    # safety layer (ours, issue 14): keeps a clearance from what the proximity sensor sees
+    safety: bool = True  # false: no safety layer (the paper's controller)
+    safety_clearance_m: float = 1.0  # d_s, m: acts on a return whose distance to the own footprint is below d_s
+    safety_gain: float = 4.0  # k_s, m/s^2: push away at k_s (1 - c / d_s) per return, c its clearance
+    safety_brake: float = 2.0  # k_b, 1/s: and brake the own velocity towards it at k_b (1 - c / d_s)
 
     def R_R_for(self, mode: str, n_robots: int) -> float:  # noqa: N802
         """Robot-robot equilibrium distance for `mode` with `n_robots` in the group."""
@@ -161,6 +173,11 @@ class SensorParams:
     sigma_psi_cam: float = 0.05  # rad, camera bearing
     sigma_tracer_x: float = 1.0  # m
     sigma_tracer_y: float = 1.0  # m
+    # proximity sensor (ours, issue 14): range and bearing of the nearest point of every body
+    # (robot or target) within proximity_radius_m of the robot's centre, no ids, no radio
+    proximity_radius_m: float = 4.0  # m; 0 = no proximity sensor
+    sigma_prox_R: float = 0.05  # m, proximity range noise
+    sigma_prox_psi: float = 0.02  # rad, proximity bearing noise
 
 
 @dataclass(frozen=True)
@@ -187,6 +204,15 @@ class RadioParams:
     # each partition: (t0_s, t1_s, side A ids, side B ids): a packet sent at t0 <= t_k < t1
     # between a robot of A and one of B (either direction) is lost
     partitions: tuple[tuple[float, float, tuple[int, ...], tuple[int, ...]], ...] = ()
+
+
+@dataclass(frozen=True)
+class ContactParams:
+    """[contact]: the world's response to touching bodies (ours, issue 14; world/collide.py).
+    Contacts are detected and recorded whatever the response."""
+
+    response: str = "stop"  # stop: the two bodies halt where they first touch (inelastic) | none: they pass through (the paper)
+    release_m: float = 0.05  # m: a contact ends when the bodies are this far apart again (a new touch after that is a new contact)
 
 
 @dataclass(frozen=True)
@@ -224,6 +250,7 @@ class Scenario:
     sensors: SensorParams = field(default_factory=SensorParams)
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     radio: RadioParams = field(default_factory=RadioParams)
+    contact: ContactParams = field(default_factory=ContactParams)
     initial: InitialParams = field(default_factory=InitialParams)
     schedule: ScheduleParams = field(default_factory=ScheduleParams)
 
@@ -236,6 +263,7 @@ TABLES = {
     "sensors": SensorParams,
     "estimator": EstimatorParams,
     "radio": RadioParams,
+    "contact": ContactParams,
     "initial": InitialParams,
     "schedule": ScheduleParams,
 }

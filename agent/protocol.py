@@ -107,6 +107,9 @@ class Sense:
     tracer: tuple[float, float] | None  # (x_it, y_it) m from the overhead tracer, Eq 77
     receptions: tuple[Reception, ...]  # radio packets of tick k-1
     n_alive: int  # robots in the run (for logging only; the controller counts what it hears)
+    # proximity sensor (ours, issue 14): (range m, bearing rad) of the nearest point of every
+    # body within sensors.proximity_radius_m, nearest first, no ids; bearings as the camera's
+    proximity: tuple[tuple[float, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -157,6 +160,9 @@ class Truth:
     target: tuple[float, float, float, float]
     force: tuple[float, float]
     events: tuple[tuple[float, int, str], ...]  # membership events at this tick (t_s, robot, kind)
+    # contacts that began over [t_k, t_k+1] (ours, issue 14): (t_s = t_k+1, body a, body b,
+    # relative speed m/s at impact); a body is a robot id or -1 for the target (a < b)
+    contacts: tuple[tuple[float, int, int, float], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -354,6 +360,20 @@ def _reception(v, path) -> Reception:
     return Reception(sender, *f)
 
 
+def _contact(v, path) -> tuple[float, int, int, float]:
+    items = _list(v, path, 4)
+    a, b = _int(items[1], f"{path}[1]"), _int(items[2], f"{path}[2]")
+    for n, x in ((1, a), (2, b)):
+        if not -1 <= x <= MAX_ROBOT_ID:
+            raise _fail(f"{path}[{n}]", f"body must be a robot id or -1 (the target), out of range [-1, {MAX_ROBOT_ID}]", x)
+    if a == b:
+        raise _fail(path, "a contact needs two different bodies", v)
+    speed = _float(items[3], f"{path}[3]")
+    if speed < 0.0:
+        raise _fail(f"{path}[3]", "relative speed must be >= 0", speed)
+    return (_float(items[0], f"{path}[0]"), a, b, speed)
+
+
 def _decode_fields(name: str, d: dict):
     nan_ok = _NAN_OK.get(name, set())
     g = d.get
@@ -374,6 +394,9 @@ def _decode_fields(name: str, d: dict):
                 _reception(r, f"receptions[{i}]") for i, r in enumerate(_list(g("receptions"), "receptions"))
             ),
             n_alive=_int(g("n_alive"), "n_alive"),
+            proximity=tuple(
+                _floats(p, f"proximity[{i}]", 2) for i, p in enumerate(_list(g("proximity"), "proximity"))
+            ),
         )
     if name == "Actuate":
         return Actuate(robot=_int(g("robot"), "robot"), k=_int(g("k"), "k"), u=_floats(g("u"), "u", 2))
@@ -424,6 +447,7 @@ def _decode_fields(name: str, d: dict):
                 )
                 for i, e in enumerate(_list(g("events"), "events"))
             ),
+            contacts=tuple(_contact(c, f"contacts[{i}]") for i, c in enumerate(_list(g("contacts"), "contacts"))),
         )
     if name == "Stats":
         return Stats(

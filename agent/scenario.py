@@ -29,6 +29,7 @@ ROBOT_SPRINGS = ("one_sided", "two_sided")
 DESIRED_VELOCITIES = ("own_plus_accel", "integrated")
 STEERING_LAWS = ("smooth", "paper")
 EVENTS = ("join", "leave")
+CONTACT_RESPONSES = ("stop", "none")
 
 
 class ScenarioError(ValueError):
@@ -133,11 +134,12 @@ def _unknown(kind: str, name: str, known: list[str]) -> ScenarioError:
 POSITIVE = (
     "run.dt_s", "run.duration_s",
     "robot.m", "robot.d", "robot.I", "robot.tau1_max", "robot.tau2_max", "robot.rho",
-    "robot.steer_limit",
+    "robot.steer_limit", "robot.width_m",
     "target.m_t",
     "control.k_phi", "control.R_t", "control.R_R", "control.cover_factor",
     "control.hunt_slack", "control.horizon_s", "control.brake_time_s",
     "control.spring_accel_max", "control.spring_bound_radius", "control.spring_guard_m",
+    "control.safety_clearance_m",
     "estimator.teammate_timeout_s",
     "radio.max_range_m",
 )  # fmt: skip
@@ -149,6 +151,8 @@ NON_NEGATIVE = (
     "control.speed_floor", "control.turn_threshold", "control.turn_speed",
     "estimator.teammate_accel_noise",
     "radio.loss", "radio.delay_ticks",
+    "target.radius_m", "sensors.proximity_radius_m", "control.safety_gain", "control.safety_brake",
+    "contact.release_m",
     "initial.spawn_heading_spread_deg", "initial.spawn_min_separation",
 )  # fmt: skip
 AT_LEAST_ONE = ("run.robots",)
@@ -158,6 +162,7 @@ CHOICES = {
     "control.robot_spring": ROBOT_SPRINGS,
     "control.desired_velocity": DESIRED_VELOCITIES,
     "control.steering_law": STEERING_LAWS,
+    "contact.response": CONTACT_RESPONSES,
 }
 
 

@@ -117,7 +117,7 @@ def test_summary_keys_exact(square_log):
         "scenario", "robots", "seed", "clock", "window_s", "distance_to_target_m",
         "encirclement_error", "max_angular_gap_ratio", "min_robot_distance_m", "rmse",
         "tau1_saturated_fraction", "tau2_saturated_fraction", "reversing_fraction_window",
-        "target_speed_final_mps", "membership_events",
+        "target_speed_final_mps", "membership_events", "min_clearance_m", "collisions",
     }
 
 

@@ -53,6 +53,13 @@ EXPECTED = {
         run=RunParams(mode="cover", robots=4),
         initial=InitialParams(robots=((-14.0, 3.0, 120.0, 0.0, 0.0),)),
     ),
+    "crash": Scenario(
+        name="crash",
+        run=RunParams(mode="follow", robots=2, duration_s=20.0, window_s=(10.0, 20.0)),
+        control=ControlParams(safety=False),
+        initial=InitialParams(target=(0.0, 0.0, 40.0, 0.0),
+                              robots=((-4.0, 0.0, 0.0, 3.0, 0.0), (4.0, 0.0, 180.0, 3.0, 0.0))),
+    ),
 }
 
 

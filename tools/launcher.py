@@ -29,7 +29,7 @@ from agent.params import Scenario
 from agent.transport import ENV_KEYS, open_session
 from tools.acl import RunCredentials, robot_user
 from tools.agent_server import AgentProcess, AgentServer, agent_server_enabled
-from tools.runlog import RunLog
+from tools.runlog import RunLog, contact_dict
 
 PR_SET_PDEATHSIG = 1
 
@@ -347,6 +347,7 @@ class RunLogBuilder:
         self.ticks: set[int] = set()  # ticks with a truth message
         self.ids: set[int] = set()  # robots of any truth or estimate message
         self.events: dict[int, tuple] = {}  # k -> that tick's membership events
+        self.contacts: dict[int, tuple] = {}  # k -> the contacts that began in its step
         self.last_robots: tuple[int, ...] = ()  # the robots of the latest tick seen
         self._last_k = -1  # that tick
         self._beyond: dict[tuple[int, int], list] = {}  # (k, r) -> [(j, p)] with j past the arrays
@@ -398,6 +399,7 @@ class RunLogBuilder:
             self._last_k, self.last_robots = k, tuple(m.robots)
         self.ticks.add(k)
         self.events[k] = m.events
+        self.contacts[k] = m.contacts
 
     def add_estimate(self, e: P.Estimate) -> None:
         k, r = e.k, e.robot
@@ -429,9 +431,11 @@ class RunLogBuilder:
             a[name] = arr[(slice(None),) + (slice(0, N),) * len(robot_axes)]
         membership = [{"t_s": t_s, "robot": r, "event": kind}
                       for k in sorted(self.events) for t_s, r, kind in self.events[k]]
+        contacts = [contact_dict(c) for k in sorted(self.contacts) for c in self.contacts[k]]
         return RunLog(
             t=np.arange(self.K) * self.sc.run.dt_s,
             membership=membership,
+            contacts=contacts,
             **{name: np.ascontiguousarray(v) for name, v in a.items()},
             **RunLog.facts(self.sc, self.clock),
         )

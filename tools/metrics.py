@@ -25,6 +25,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from tools.runlog import RunLog
+from world import collide
 
 # robot-state column indices, RunLog.robots[..., c]
 X, X_DOT, Y, Y_DOT, THETA, THETA_DOT, V, PHI = range(8)
@@ -224,6 +225,10 @@ def summarize(log: RunLog) -> dict:
     encirclement_error: RMS of d_it / R_t - 1 over the same samples;
     max_angular_gap_ratio: angular_gap_ratio of the robots present at the last tick;
     min_robot_distance_m: min true R_ij over the whole run;
+    min_clearance_m: min signed footprint-to-footprint distance (world/collide.py: < 0 the
+        depth of an overlap) over the whole run, robot-robot and robot-target pairs;
+    collisions: the world's contact events [{t_s, bodies [a, b] (robot id or "target"),
+        relative_speed_mps}];
     rmse {robot_robot_position_m, robot_target_position_m, escape_force_n}: t >= 10 s;
     tau1/tau2_saturated_fraction {run, window}: |u| >= tau_max over present robot-steps with
         a finite command;
@@ -294,6 +299,13 @@ def summarize(log: RunLog) -> dict:
         "encirclement_error": encirclement,
         "max_angular_gap_ratio": gap_ratio,
         "min_robot_distance_m": min_robot_distance(robots),
+        "min_clearance_m": collide.min_clearance(robots, target, 0.5 * log.L, 0.5 * log.W, log.r_t),
+        "collisions": [
+            {"t_s": float(c["t_s"]),
+             "bodies": ["target" if b == collide.TARGET else int(b) for b in (c["a"], c["b"])],
+             "relative_speed_mps": float(c["relative_speed_mps"])}
+            for c in log.contacts
+        ],
         "rmse": rmse,
         "tau1_saturated_fraction": {
             "run": fraction(sat1, u_valid),

@@ -14,6 +14,8 @@ Shapes (K ticks, N robot slots; a slot is NaN while that robot is absent):
     est_target   (K, N, 4)    robot i's estimate of X_it = X_t - X_Ci (Eq 76)
     est_force    (K, N, 2)    robot i's estimate of F_t (Eq 90)
     membership   list of {"t_s": float, "robot": int, "event": "join" | "leave"}
+    contacts     list of {"t_s": float, "a": int, "b": int, "relative_speed_mps": float}, the
+                 world's contact events (a body is a robot id or -1, the target; a < b)
 Row k holds the state at t[k] and what the agents computed from the sense message of tick k.
 """
 
@@ -23,6 +25,12 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+
+
+def contact_dict(c) -> dict:
+    """A contact event (t_s, a, b, relative speed) of world.core.World / Truth as a RunLog row."""
+    t_s, a, b, speed = c
+    return {"t_s": float(t_s), "a": int(a), "b": int(b), "relative_speed_mps": float(speed)}
 
 
 @dataclass
@@ -37,6 +45,7 @@ class RunLog:
     est_target: np.ndarray
     est_force: np.ndarray
     membership: list[dict] = field(default_factory=list)
+    contacts: list[dict] = field(default_factory=list)
     # run facts for the summary (filled by whoever produced the log)
     scenario: str = ""
     seed: int = 0
@@ -44,6 +53,8 @@ class RunLog:
     window_s: tuple[float, float] = (60.0, 110.0)
     R_t: float = 5.0
     L: float = 2.0
+    W: float = 1.0  # car footprint width (robot.width_m)
+    r_t: float = 0.5  # target footprint radius (target.radius_m)
     tau1_max: float = 1.0
     tau2_max: float = 5.0
     k_t: float = 1.0
@@ -55,7 +66,8 @@ class RunLog:
         what every producer (tools.sim, the launcher, the MCAP reader) fills in the same way."""
         return {
             "scenario": sc.name, "seed": sc.run.seed, "clock": clock, "window_s": tuple(sc.run.window_s),
-            "R_t": sc.control.R_t, "L": sc.robot.L, "tau1_max": sc.robot.tau1_max,
+            "R_t": sc.control.R_t, "L": sc.robot.L,
+            "W": sc.robot.width_m, "r_t": sc.target.radius_m, "tau1_max": sc.robot.tau1_max,
             "tau2_max": sc.robot.tau2_max, "k_t": sc.target.k_t, "c_t": sc.target.c_t,
         }
 
@@ -68,7 +80,8 @@ class RunLog:
         cut = {name: getattr(self, name)[:K] for name in per_tick}
         t_end = float(self.t[K - 1]) if K > 0 else 0.0
         membership = [e for e in self.membership if e["t_s"] <= t_end + 1e-9]
-        return replace(self, membership=membership, **cut)
+        contacts = [e for e in self.contacts if e["t_s"] <= t_end + 1e-9]
+        return replace(self, membership=membership, contacts=contacts, **cut)
 
     @property
     def n_slots(self) -> int:

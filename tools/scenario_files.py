@@ -36,7 +36,7 @@ from agent.scenario import (
     scenario_to_dict,
 )
 
-BUILTINS = ("follow", "hunt", "cover")
+BUILTINS = ("follow", "hunt", "cover", "crash")
 
 # name -> (one-line description, differences from Scenario() in dict form, extra notes)
 BUILTIN_SPECS: dict[str, tuple[str, dict, dict[str, str]]] = {
@@ -60,6 +60,21 @@ BUILTIN_SPECS: dict[str, tuple[str, dict, dict[str, str]]] = {
             "initial": {"robots": [[-14.0, 3.0, 120.0, 0.0, 0.0]]},
         },
         {"initial.robots": "robot 0 starts at body angle 120 deg, the others by the spawn rule"},
+    ),
+    "crash": (
+        "two robots driven head-on at 3 m/s with the safety layer off: one contact (issue 14)",
+        {
+            "run": {"mode": "follow", "robots": 2, "duration_s": 20.0, "window_s": [10.0, 20.0]},
+            "control": {"safety": False},
+            "initial": {
+                "target": [0.0, 0.0, 40.0, 0.0],
+                "robots": [[-4.0, 0.0, 0.0, 3.0, 0.0], [4.0, 0.0, 180.0, 3.0, 0.0]],
+            },
+        },
+        {
+            "initial.robots": "head-on 8 m apart (centres) at 3 m/s each: too close to stop (1 m/s^2) or swerve",
+            "control.safety": "off (the crash is too close to avoid anyway: with it on they still touch)",
+        },
     ),
 }
 

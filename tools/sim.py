@@ -15,7 +15,7 @@ import numpy as np
 
 from agent.brain import Brain
 from agent.params import Scenario
-from tools.runlog import RunLog
+from tools.runlog import RunLog, contact_dict
 from world.core import World
 
 
@@ -42,6 +42,7 @@ class LogBuilder:
         self.est_target = np.full((K, N, 4), nan)
         self.est_force = np.full((K, N, 2), nan)
         self.membership: list[dict] = []
+        self.contacts: list[dict] = []
         self._clear()
 
     def _clear(self) -> None:
@@ -131,6 +132,7 @@ class LogBuilder:
             est_target=self.est_target,
             est_force=self.est_force,
             membership=self.membership,
+            contacts=self.contacts,
             **RunLog.facts(sc, clock),
         )
 
@@ -182,6 +184,8 @@ def run(sc: Scenario, progress: bool = False) -> RunLog:
         world.radio(radios)
         world.step(commands)
         log.tau_row(k, world)
+        if world.new_contacts:
+            log.contacts += [contact_dict(c) for c in world.new_contacts]
         if progress and k % 200 == 0:
             el = time.monotonic() - t_wall
             print(f"\r  t = {t:7.1f} s / {sc.run.duration_s:g} s  ({el:5.1f} s wall)", end="", file=sys.stderr)

@@ -24,7 +24,7 @@ from agent import model
 from agent.estimate import Reception
 from agent.params import Scenario
 from agent.protocol import Radio, Sense
-from world import sensors
+from world import collide, sensors
 from world.physics import _step_bodies_lists
 from world.target import _escape_force_xy, force_noise
 
@@ -33,6 +33,7 @@ KEY_TARGET = 0
 KEY_SENSORS = 1
 KEY_SPAWN = 2
 KEY_RADIO = 3  # radio faults: packet-loss draws, per receiver
+KEY_PROXIMITY = 4  # proximity sensor noise, per robot (its own stream: no other draw moves)
 
 
 def generator(seed: int, *key: int) -> np.random.Generator:
@@ -59,6 +60,13 @@ class World:
         # packets the medium did not deliver, by cause (a packet is counted once, first cause)
         self.radio_lost = {"loss": 0, "range": 0, "partition": 0}
         self.radio_delivered = 0
+        self.rng_prox: dict[int, np.random.Generator] = {}
+        # bodies (world/collide.py): car half extents, target radius, bounding radius of a car
+        self.hl, self.hw, self.r_t = sc.robot.d, 0.5 * sc.robot.width_m, sc.target.radius_m
+        self.rc = math.hypot(self.hl, self.hw)
+        self.contacts: list[tuple[float, int, int, float]] = []  # every contact event of the run
+        self.new_contacts: tuple[tuple[float, int, int, float], ...] = ()  # those of the last step
+        self.in_contact: set[tuple[int, int]] = set()  # pairs (a < b) touching since their event
 
     @property
     def t(self) -> float:
@@ -105,12 +113,15 @@ class World:
         self.u_prev[robot] = np.zeros(2)
         self.rng_sensors[robot] = generator(self.seed, KEY_SENSORS, robot)
         self.rng_radio[robot] = generator(self.seed, KEY_RADIO, robot)
+        self.rng_prox[robot] = generator(self.seed, KEY_PROXIMITY, robot)
         self.pending[robot] = []
         return X
 
     def remove_robot(self, robot: int) -> None:
-        for d in (self.robots, self.tau, self.u_prev, self.rng_sensors, self.rng_radio, self.pending):
+        for d in (self.robots, self.tau, self.u_prev, self.rng_sensors, self.rng_radio, self.pending,
+                  self.rng_prox):
             d.pop(robot, None)
+        self.in_contact = {p for p in self.in_contact if robot not in p}
         for lst in self.pending.values():
             lst[:] = [r for r in lst if r.sender != robot]
         for by_receiver in self.in_flight.values():
@@ -135,6 +146,7 @@ class World:
                 if i in self.pending:
                     self.pending[i] += recs
         out = {}
+        prox = self._proximity() if s.proximity_radius_m > 0.0 and n else {}
         for i in self.ids():
             X = self.robots[i].tolist()
             rng = self.rng_sensors[i]
@@ -156,8 +168,44 @@ class World:
                 tracer=sensors._tracer(rxy, txy, w[sensors.CAMERA_NORMALS :], s),
                 receptions=tuple(self.pending[i]),
                 n_alive=n,
+                proximity=prox.get(i, ()),
             )
             self.pending[i] = []
+        return out
+
+    def _proximity(self) -> dict[int, tuple[tuple[float, float], ...]]:
+        """The proximity sensor at t_k: per robot, (range, bearing) of the nearest point of
+        every other body's footprint whose distance from the robot's centre is at most
+        sensors.proximity_radius_m, nearest first; range and bearing noise drawn from the
+        robot's own proximity generator, 2 normals per body seen (none when nothing is near)."""
+        s = self.sc.sensors
+        R = s.proximity_radius_m
+        hl, hw, r_t = self.hl, self.hw, self.r_t
+        T = self.target.tolist()
+        poses = {i: (X[0], X[2], math.cos(X[4]), math.sin(X[4])) for i, X in
+                 ((i, self.robots[i].tolist()) for i in self.ids())}
+        reach = R + self.rc
+        out = {}
+        for i, (x, y, _, _) in poses.items():
+            seen = []
+            for j, (bx, by, c, sn) in poses.items():
+                if j != i and abs(bx - x) <= reach and abs(by - y) <= reach:
+                    qx, qy = collide.nearest_point_rect(x, y, bx, by, c, sn, hl, hw)
+                    rho = math.hypot(qx - x, qy - y)
+                    if rho <= R:
+                        seen.append((rho, math.atan2(qy - y, qx - x)))
+            dx, dy = T[0] - x, T[2] - y
+            dc = math.hypot(dx, dy)
+            if dc - r_t <= R:
+                rho = max(dc - r_t, 0.0)
+                seen.append((rho, math.atan2(dy, dx)))
+            if seen:
+                seen.sort()
+                w = self.rng_prox[i].standard_normal(2 * len(seen)).tolist()
+                out[i] = tuple(
+                    (max(0.0, rho + s.sigma_prox_R * w[2 * n]), psi + s.sigma_prox_psi * w[2 * n + 1])
+                    for n, (rho, psi) in enumerate(seen)
+                )
         return out
 
     def radio(self, radios: list[Radio]) -> None:
@@ -234,15 +282,99 @@ class World:
             self.u_prev[i] = np.array([u1, u2])
         noise = force_noise(self.rng_target, self.sc.target, dt)
         # physics.step_bodies on the floats it would convert to
-        states = [self.robots[i].tolist() for i in ids]
-        target = self.target.tolist()
-        states, target = _step_bodies_lists(states, target, taus, noise.tolist(), dt, rp, self.sc.target)
+        before = [self.robots[i].tolist() for i in ids]
+        target0 = self.target.tolist()
+        states, target = _step_bodies_lists(before, target0, taus, noise.tolist(), dt, rp, self.sc.target)
         clip = rp.steering_stop
-        for i, X in zip(ids, states):
-            over = clip and abs(X[7]) > rp.steer_limit  # step_bodies' clip_steering, per robot
-            self.robots[i] = model.clip_steering(np.array(X), rp) if over else np.array(X)
-        self.target = np.array(target)
+        for n, X in enumerate(states):
+            if clip and abs(X[7]) > rp.steer_limit:  # step_bodies' clip_steering, per robot
+                states[n] = model.clip_steering(np.array(X), rp).tolist()
         self.k += 1
+        self._contact(ids, before, states, target0, target)
+        for i, X in zip(ids, states):
+            self.robots[i] = np.array(X)
+        self.target = np.array(target)
+
+    def _contact(self, ids, before, states, target0, target) -> None:
+        """Contacts of the step just taken (t_k -> t_k+1); states, target: the bodies at
+        t_k+1, changed in place by the response.
+
+        A pair touches when its footprints overlap at t_k+1 (world/collide.py). With
+        contact.response = "stop" the two bodies of each such pair halt where they first
+        touch: their poses (x, y, theta) are moved back along the step's straight line to the
+        last fraction at which the pair does not overlap (bisection), and every velocity
+        (x_dot, y_dot, theta_dot, v; the target's x_dot, y_dot) is set to 0 - a perfectly
+        inelastic stop, so no energy is created and no overlap remains (a stopped body that
+        now overlaps a third one is moved back again, at most 8 rounds, then to its pose at
+        t_k). A pair that already overlapped at t_k (e.g. with response "none") is left as it
+        is. Each pair that touches and was not in contact gives one event (t_k+1, a, b,
+        |relative centre velocity| at t_k+1 before the response); the pair stays in contact
+        until its clearance exceeds contact.release_m."""
+        c = self.sc.contact
+        hl, hw, r_t = self.hl, self.hw, self.r_t
+        T = collide.TARGET
+        new = {i: (X[0], X[2], X[4]) for i, X in zip(ids, states)}
+        new[T] = (target[0], target[2], None)
+        reach = 2.0 * self.rc + c.release_m
+        reach_t = self.rc + r_t + c.release_m
+        near = []  # (a, b) with a < b whose bounding circles come within release_m
+        for n, a in enumerate(ids):
+            ax, ay, _ = new[a]
+            if math.hypot(target[0] - ax, target[2] - ay) <= reach_t:
+                near.append((T, a))
+            for b in ids[n + 1:]:
+                bx, by, _ = new[b]
+                if abs(bx - ax) <= reach and abs(by - ay) <= reach:
+                    near.append((a, b))
+        if not near and not self.in_contact:
+            self.new_contacts = ()
+            return
+        dist = {p: collide.signed_distance(new[p[0]], new[p[1]], hl, hw, r_t) for p in near}
+        hits = [p for p, dd in dist.items() if dd < 0.0]
+        vel = {i: (X[1], X[3]) for i, X in zip(ids, states)}
+        vel[T] = (target[1], target[3])
+        events = []
+        t = self.t
+        for a, b in hits:
+            if (a, b) not in self.in_contact:
+                va, vb = vel[a], vel[b]
+                events.append((t, a, b, math.hypot(va[0] - vb[0], va[1] - vb[1])))
+        if hits and c.response == "stop":
+            old = {i: (X[0], X[2], X[4]) for i, X in zip(ids, before)}
+            old[T] = (target0[0], target0[2], None)
+            cur = dict(new)
+            stopped: set[int] = set()
+            todo = hits
+            for round_ in range(9):
+                moved = set()
+                for a, b in todo:
+                    if collide.signed_distance(old[a], old[b], hl, hw, r_t) < 0.0:
+                        continue  # overlapping already at t_k: nothing to go back to
+                    f = 0.0 if round_ == 8 else collide.first_touch(old[a], cur[a], old[b], cur[b], hl, hw, r_t)
+                    for x in (a, b):
+                        cur[x] = collide._lerp_pose(old[x], cur[x], f)
+                        moved.add(x)
+                stopped |= moved
+                if not moved:
+                    break
+                todo = [p for p in near if (p[0] in moved or p[1] in moved)
+                        and collide.signed_distance(cur[p[0]], cur[p[1]], hl, hw, r_t) < 0.0
+                        and collide.signed_distance(old[p[0]], old[p[1]], hl, hw, r_t) >= 0.0]
+                if not todo:
+                    break
+            index = {i: n for n, i in enumerate(ids)}
+            for x in stopped:
+                px, py, th = cur[x]
+                if x == T:
+                    target[0], target[1], target[2], target[3] = px, 0.0, py, 0.0
+                else:
+                    X = states[index[x]]
+                    X[0], X[1], X[2], X[3], X[4], X[5], X[6] = px, 0.0, py, 0.0, th, 0.0, 0.0
+            new = cur
+            dist = {p: collide.signed_distance(new[p[0]], new[p[1]], hl, hw, r_t) for p in near}
+        self.in_contact = set(hits) | {p for p in self.in_contact if dist.get(p, math.inf) <= c.release_m}
+        self.new_contacts = tuple(events)
+        self.contacts.extend(events)
 
     def true_force(self) -> np.ndarray:
         ids = self.ids()

@@ -29,6 +29,7 @@ from agent import protocol as P
 from agent.params import Scenario
 from agent.scenario import scenario_to_dict
 from agent.transport import has_router, open_error, open_session
+from world import collide
 from world.core import World
 
 EXIT_OK = 0
@@ -41,11 +42,12 @@ EXIT_STOPPED = 130
 _LOG_SINK: list = []  # (session, run) once the session is open: log lines also go to zenoh
 
 
-def log(text: str) -> None:
+def log(text: str, level: str | None = None) -> None:
     print(f"[world] {text}", file=sys.stderr, flush=True)
     if _LOG_SINK:
         session, run = _LOG_SINK[0]
-        level = "error" if text.startswith("error") else "info"
+        if level is None:
+            level = "error" if text.startswith("error") else "info"
         try:
             session.put(P.key_log(run, "world"), P.encode(P.LogLine(level, "world", text[:4096]), 0, time.time_ns()))
         except zenoh.ZError:
@@ -492,11 +494,16 @@ class WorldNode:
                 force = w.true_force()
                 states = [w.robots[rid].tolist() for rid in live]
                 target = w.target.tolist()
+                contacts = ()
                 if k < steps:
                     w.radio([radios[r] for r in sorted(radios)])
                     w.step(commands)
                     taus = tuple(tuple(w.tau[rid].tolist()) for rid in live)
                     u = tuple(tuple(w.u_prev[rid].tolist()) for rid in live)
+                    contacts = w.new_contacts
+                    for t_c, a, b, speed in contacts:  # one warning per contact (Foxglove: /foxglove/log)
+                        log(f"contact at t = {t_c:.2f} s: {collide.body_name(a)} and {collide.body_name(b)} "
+                            f"touched at {speed:.2f} m/s relative speed ({sc.contact.response} response)", "warning")
                 else:
                     taus = tuple((math.nan, math.nan) for _ in live)
                     u = tuple(commands.get(r, (0.0, 0.0)) for r in live)
@@ -510,6 +517,7 @@ class WorldNode:
                     target=tuple(target),
                     force=(float(force[0]), float(force[1])),
                     events=tuple(events),
+                    contacts=contacts,
                 )
                 pending_truth = (truth, self.seq, now_ns)
                 if self.clock == "lockstep":
