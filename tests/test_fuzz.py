@@ -64,7 +64,8 @@ def fuzz_settings(n: int):
 _REC = Reception(sender=2, rss=9.1, psi=0.3, theta=0.1, v=0.2, phi=0.0, tau1=0.0, tau2=0.1)
 VALID = [
     P.Sense(robot=1, k=7, t_s=0.35, theta=0.1, v=0.5, phi=-0.2, tau_prev=(0.1, 0.2), u_prev=(0.3, 0.4),
-            camera=(5.0, 0.2), tracer=(1.0, 2.0), receptions=(_REC, _REC), n_alive=4),
+            camera=(5.0, 0.2), tracer=(1.0, 2.0), receptions=(_REC, _REC), n_alive=4,
+            proximity=((0.8, 1.2), (3.5, -2.0))),
     P.Sense(robot=0, k=0, t_s=0.0, theta=0.0, v=0.0, phi=0.0, tau_prev=(0.0, 0.0), u_prev=(0.0, 0.0),
             camera=None, tracer=None, receptions=(), n_alive=1),
     P.Actuate(robot=3, k=12, u=(0.5, -4.0)),
@@ -74,7 +75,7 @@ VALID = [
     P.Clock(k=20, t_s=1.0, state="running", robots=(0, 1, 2)),
     P.Truth(k=1, t_s=0.05, robots=(0, 1), states=((0.0,) * 8, (1.0,) * 8), u=((0.0, 0.0), (1.0, 1.0)),
             tau=((0.0, 0.0), (math.nan, math.nan)), target=(0.0, 0.0, 0.0, 0.0), force=(0.1, 0.2),
-            events=((0.0, 0, "join"), (0.05, 1, "leave"))),
+            events=((0.0, 0, "join"), (0.05, 1, "leave")), contacts=((0.05, -1, 1, 1.5), (0.05, 0, 1, 0.0))),
     P.Stats(rejected=3, late=1, rejected_commands=0, latency_p50_ms=1.5, latency_p99_ms=math.nan,
             wall_s=2.0, ticks=100),
     P.LogLine(level="warning", source="agent 3", text="hello"),

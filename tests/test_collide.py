@@ -1,0 +1,286 @@
+"""Bodies (issue 14): exact footprint tests, the contact response, the proximity sensor and the
+safety layer. Closed forms for the geometry; the crash scenario for the physics."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from agent import control
+from agent import protocol as P
+from agent.brain import Brain
+from agent.params import ControlParams, RobotParams, RunParams, Scenario, SensorParams
+from tools.metrics import summarize
+from tools.scenario_files import load_scenario
+from tools.sim import run
+from world import collide
+from world.core import World
+
+HL, HW, R = 1.0, 0.5, 0.5  # car half extents (d, width / 2) and target radius, the defaults
+EXACT = 1e-12  # closed forms, floating point only
+SAMPLED_TOL_M = 0.01  # boundary sampling at <= 0.0135 m spacing (150 points an edge)
+NOISE_RTOL = 0.1  # sample std vs sigma over 2000 draws (3 sigma of the std estimate ~ 0.05)
+ENERGY_TOL = 1e-12
+
+
+# ------------------------------------------------------------------------------ geometry
+
+
+@pytest.mark.parametrize(
+    ("b", "expected"),
+    [
+        ((3.0, 0.0, 0.0), 1.0),  # end to end, aligned: 3 - 2 hl
+        ((0.0, 1.5, 0.0), 0.5),  # side by side: 1.5 - 2 hw
+        ((2.0, 0.0, 0.0), 0.0),  # touching end to end
+        ((0.0, 1.0, math.pi), 0.0),  # touching side by side (b reversed)
+        ((1.5, 0.0, 0.0), -0.5),  # overlap 0.5 along x (the smallest separating translation)
+        ((0.0, 0.0, math.pi / 2), -1.5),  # a cross: no vertex inside the other, overlap 1.5
+        ((2.3, 1.4, 0.0), 0.5),  # corner to corner: hypot(0.3, 0.4)
+        ((2.0, 0.0, math.pi / 2), 0.5),  # b across: its half width along x is hw = 0.5
+        ((3.0, 0.0, math.pi / 4), 3.0 - 1.0 - 1.5 / math.sqrt(2.0)),  # b's corner at a's end face
+    ],
+)
+def test_rect_rect_closed_forms(b, expected):
+    a = (0.0, 0.0, 0.0)
+    assert collide.rect_rect(a, b, HL, HW) == pytest.approx(expected, abs=EXACT)
+    assert collide.rect_rect(b, a, HL, HW) == pytest.approx(expected, abs=EXACT)
+    # rotating and translating the pair together changes nothing
+    th, ox, oy = 0.7, -3.0, 12.0
+    c, s = math.cos(th), math.sin(th)
+
+    def move(p):
+        return (ox + c * p[0] - s * p[1], oy + s * p[0] + c * p[1], p[2] + th)
+
+    assert collide.rect_rect(move(a), move(b), HL, HW) == pytest.approx(expected, abs=1e-9)
+    vec = collide.rect_rect_np(np.array([a, move(a)]), np.array([b, move(b)]), HL, HW)
+    np.testing.assert_allclose(vec, [expected, expected], atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("centre", "expected"),
+    [((2.5, 0.0), 1.0), ((0.0, -2.0), 1.0), ((1.3, 0.9), 0.0), ((1.0 + 3.0, 0.5 + 4.0), 4.5), ((0.5, 0.0), -1.0)],
+)
+def test_rect_disc_closed_forms(centre, expected):
+    assert collide.rect_disc((0.0, 0.0, 0.0), centre[0], centre[1], R, HL, HW) == pytest.approx(expected, abs=EXACT)
+    assert collide.signed_distance((centre[0], centre[1], None), (0.0, 0.0, 0.0), HL, HW, R) == pytest.approx(
+        expected, abs=EXACT)
+
+
+def _boundary(pose, n=150):
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    t = np.linspace(-1.0, 1.0, n)
+    u = np.concatenate([t * HL, np.full(n, HL), t * HL, np.full(n, -HL)])
+    w = np.concatenate([np.full(n, HW), t * HW, np.full(n, -HW), t * HW])
+    return np.stack([x + u * c - w * s, y + u * s + w * c], axis=1)
+
+
+def test_rect_rect_matches_sampled_boundaries_on_random_pairs():
+    """Separated pairs: the exact gap equals the least distance between densely sampled
+    boundaries; overlapping pairs: a boundary point of one lies inside the other."""
+    rng = np.random.default_rng(14)
+    checked = 0
+    for _ in range(40):
+        a = (0.0, 0.0, rng.uniform(-math.pi, math.pi))
+        b = (rng.uniform(-3.5, 3.5), rng.uniform(-3.5, 3.5), rng.uniform(-math.pi, math.pi))
+        d = collide.rect_rect(a, b, HL, HW)
+        pa, pb = _boundary(a), _boundary(b)
+        if d > 0.01:
+            gap = np.min(np.hypot(*(pa[:, None, :] - pb[None, :, :]).transpose(2, 0, 1)))
+            assert d == pytest.approx(gap, abs=SAMPLED_TOL_M), (a, b)
+            checked += 1
+        elif d < -0.01:
+            inside = [collide.point_rect(px, py, b[0], b[1], math.cos(b[2]), math.sin(b[2]), HL, HW) < 0 for px, py in pa]
+            assert any(inside), (a, b)
+    assert checked >= 12
+
+
+def test_min_clearance_over_a_log_is_the_smallest_pair():
+    robots = np.full((3, 3, 8), np.nan)
+    robots[:, 0, [0, 2, 4]] = [0.0, 0.0, 0.0]
+    robots[:, 1, [0, 2, 4]] = [[3.0, 0.0, 0.0], [2.4, 0.0, 0.0], [5.0, 0.0, 0.0]]  # gaps 1.0, 0.4, 3.0
+    target = np.zeros((3, 4))
+    target[:, 0], target[:, 2] = 0.0, 5.0  # 5 - 0.5 - 0.5 = 4.0 from robot 0
+    assert collide.min_clearance(robots, target, HL, HW, R) == pytest.approx(0.4, abs=EXACT)
+
+
+# ------------------------------------------------------------------------------ contact
+
+
+@pytest.fixture(scope="module")
+def crash():
+    sc = load_scenario("crash")
+    return sc, run(sc)
+
+
+def _kinetic(sc, X):
+    """Translational + yaw kinetic energy of a car state (robot.m, robot.inertia)."""
+    return 0.5 * sc.robot.m * (X[1] ** 2 + X[3] ** 2) + 0.5 * sc.robot.inertia * X[5] ** 2
+
+
+def test_crash_records_exactly_one_contact_with_sane_physics(crash):
+    sc, log = crash
+    s = summarize(log)
+    assert len(s["collisions"]) == 1, s["collisions"]
+    c = s["collisions"][0]
+    assert c["bodies"] == [0, 1] and c["relative_speed_mps"] > 1.0, c
+    assert np.all(np.isfinite(log.robots)) and np.all(np.isfinite(log.target))
+    # no overlap at any tick, so none grows: the bodies stop where they first touch
+    assert s["min_clearance_m"] >= 0.0 and s["min_clearance_m"] < 1e-3, s["min_clearance_m"]
+    p = log.robots[..., [0, 2, 4]]
+    clearance = collide.rect_rect_np(p[:, 0], p[:, 1], HL, HW)
+    assert np.all(clearance >= 0.0)
+    # energy not created: both cars at rest right after the contact, moving before
+    k = int(round(c["t_s"] / sc.run.dt_s))
+    before = sum(_kinetic(sc, log.robots[k - 1, i]) for i in (0, 1))
+    after = sum(_kinetic(sc, log.robots[k, i]) for i in (0, 1))
+    assert before > 1.0 and after <= ENERGY_TOL, (before, after)
+    assert log.robots[k, 0, 6] == 0.0 and log.robots[k, 1, 6] == 0.0  # v = 0
+
+
+def test_response_none_lets_the_bodies_through_and_still_records_the_contact():
+    sc = load_scenario("crash", sets=["contact.response=none", "run.duration_s=4.0", "run.window_s=[0.0, 4.0]"])
+    s = summarize(run(sc))
+    assert len(s["collisions"]) == 1 and s["collisions"][0]["bodies"] == [0, 1]
+    assert s["min_clearance_m"] < -0.3, s["min_clearance_m"]  # they overlapped: the literal paper
+
+
+def test_the_stop_keeps_three_bodies_apart():
+    """Three cars driven into one point (v = 3 m/s each, no controller): every pair that
+    touches gets its event, no footprint overlaps at any tick, nothing gains speed."""
+    sc = Scenario(run=RunParams(robots=3))
+    w = World(sc)
+    for i, (x, y, th) in enumerate([(-3.0, 0.0, 0.0), (3.0, 0.0, math.pi), (0.0, -3.0, math.pi / 2)]):
+        w.add_robot(i, np.array([x, 3.0 * math.cos(th), y, 3.0 * math.sin(th), th, 0.0, 3.0, 0.0]))
+    w.target = np.array([0.0, 0.0, 30.0, 0.0])
+    speed0 = 3.0
+    for _ in range(40):
+        w.step({i: (0.0, 5.0) for i in range(3)})  # full throttle, straight
+        poses = {i: tuple(w.robots[i][[0, 2, 4]]) for i in range(3)}
+        for a in range(3):
+            for b in range(a + 1, 3):
+                assert collide.rect_rect(poses[a], poses[b], HL, HW) >= 0.0
+        assert all(np.all(np.isfinite(w.robots[i])) for i in range(3))
+    pairs = {(a, b) for _, a, b, _ in w.contacts}
+    # robot 2 reaches the crossing between 0 and 1 and stops both: one event per pair
+    assert pairs == {(0, 2), (1, 2)} and len(w.contacts) == len(pairs), w.contacts
+    assert all(speed <= 2 * (speed0 + 0.05 * 40 * 1.0) for *_, speed in w.contacts)
+
+
+# ------------------------------------------------------------------------------ proximity
+
+
+def _two_robot_world(sensors=SensorParams(), gap=1.5):
+    sc = Scenario(run=RunParams(robots=2), sensors=sensors)
+    w = World(sc)
+    w.add_robot(0, np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
+    w.add_robot(1, np.array([2.0 * HL + gap, 0.0, 0.0, 0.0, math.pi / 2, 0.0, 0.0, 0.0]))  # across
+    w.target = np.array([0.0, 0.0, 20.0, 0.0])  # far beyond the sensor
+    return w
+
+
+def test_proximity_sees_the_nearest_point_of_a_body_within_its_radius_only():
+    w = _two_robot_world()
+    s = w.sense()
+    # robot 1 stands across 3.5 m ahead: the nearest point of its footprint to robot 0's
+    # centre is 3.5 - hw = 3.0 m ahead, bearing 0; robot 0's nearest point to robot 1's
+    # centre is its front face, 3.5 - hl = 2.5 m behind (bearing pi)
+    (r0, b0), = s[0].proximity
+    (r1, b1), = s[1].proximity
+    sig = w.sc.sensors
+    assert abs(r0 - 3.0) < 5 * sig.sigma_prox_R and abs(b0) < 5 * sig.sigma_prox_psi
+    assert abs(r1 - 2.5) < 5 * sig.sigma_prox_R and abs(abs(b1) - math.pi) < 5 * sig.sigma_prox_psi
+    far = _two_robot_world(gap=5.0).sense()  # 5.5 m from centre to the nearest point > 4 m
+    assert far[0].proximity == () and far[1].proximity == ()
+    off = _two_robot_world(SensorParams(proximity_radius_m=0.0)).sense()
+    assert off[0].proximity == ()
+    # the sensor has its own generator: the camera and tracer noise are those without it
+    assert (off[0].camera, off[0].tracer) == (s[0].camera, s[0].tracer)
+
+
+def test_proximity_noise_has_the_documented_sigma():
+    w = _two_robot_world()
+    draws = np.array([w._proximity()[0][0] for _ in range(2000)])
+    sig = w.sc.sensors
+    assert np.std(draws[:, 0]) == pytest.approx(sig.sigma_prox_R, rel=NOISE_RTOL)
+    assert np.std(draws[:, 1]) == pytest.approx(sig.sigma_prox_psi, rel=NOISE_RTOL)
+    assert abs(np.mean(draws[:, 0]) - 3.0) < 4 * sig.sigma_prox_R / math.sqrt(2000)
+
+
+# ------------------------------------------------------------------------------ safety layer
+
+
+def test_safety_acceleration_is_none_unless_a_return_is_within_the_clearance():
+    c, r = ControlParams(), RobotParams()
+    d_s = c.safety_clearance_m
+    # a return straight ahead, just beyond d_s from the front face; one abeam beyond d_s
+    far = ((r.d + d_s + 0.01, 0.0), (0.5 * r.width_m + d_s + 0.01, math.pi / 2))
+    assert control.safety_acceleration(far, 0.0, (1.0, 0.0), c, r) is None
+    near = ((r.d + 0.5 * d_s, 0.0),)  # half the clearance ahead, closing at 1 m/s
+    ax, ay = control.safety_acceleration(near, 0.0, (1.0, 0.0), c, r)
+    assert ax == pytest.approx(-(c.safety_gain * 0.5 + c.safety_brake * 0.5 * 1.0), abs=EXACT)
+    assert ay == pytest.approx(0.0, abs=EXACT)
+
+
+def _sense(proximity):
+    return P.Sense(robot=0, k=1, t_s=0.05, theta=0.0, v=1.0, phi=0.0, tau_prev=(0.0, 1.0), u_prev=(0.0, 1.0),
+                   camera=(8.0, 0.3), tracer=(7.6, 2.4), receptions=(), n_alive=1, proximity=proximity)
+
+
+def _command(sc, proximity):
+    b = Brain(sc, 0)
+    b.step(dataclasses.replace(_sense(()), k=0, t_s=0.0))
+    act, _, _ = b.step(_sense(proximity))
+    return act.u
+
+
+def test_safety_layer_has_no_effect_when_nothing_is_near():
+    on, off = Scenario(), Scenario(control=ControlParams(safety=False))
+    far = ((3.9, 0.2), (3.0, -2.5))  # seen, but beyond the clearance of 1 m from the footprint
+    assert _command(on, far) == _command(off, far) == _command(on, ())
+    near = ((1.3, 0.0),)  # 0.3 m ahead of the front face
+    assert _command(on, near) != _command(off, near)
+    assert _command(off, near) == _command(off, ())
+
+
+def test_safety_on_and_off_give_the_same_hunt_when_nothing_comes_near():
+    """The default hunt (seed 1, min clearance 2.7 m): safety on and off bit for bit equal."""
+    a = run(load_scenario("hunt", duration=20.0))
+    b = run(load_scenario("hunt", sets=["control.safety=false"], duration=20.0))
+    assert np.array_equal(a.robots, b.robots) and np.array_equal(a.u, b.u)
+    assert summarize(a)["min_clearance_m"] > 2.0
+
+
+# ------------------------------------------------------------------------------ protocol
+
+
+@pytest.mark.parametrize(
+    ("contacts", "field"),
+    [
+        ([[0.05, -2, 1, 1.0]], "contacts[0][1]"),
+        ([[0.05, 1, 1, 1.0]], "contacts[0]"),
+        ([[0.05, 0, 1, -1.0]], "contacts[0][3]"),
+        ([[0.05, 0, 1]], "contacts[0]"),
+        ([[math.nan, 0, 1, 1.0]], "contacts[0][0]"),
+    ],
+)
+def test_bad_contacts_are_refused_naming_the_field(contacts, field):
+    truth = P.Truth(k=1, t_s=0.05, robots=(0, 1), states=((0.0,) * 8,) * 2, u=((0.0, 0.0),) * 2,
+                    tau=((0.0, 0.0),) * 2, target=(0.0,) * 4, force=(0.0, 0.0), events=())
+    d = P.to_wire(truth) | {"schema": "hunt.Truth", "version": P.SCHEMA_VERSION, "contacts": contacts}
+    import msgpack
+
+    with pytest.raises(P.ProtocolError, match=f"field '{field.replace('[', '.').replace(']', '.')}"):
+        P.decode(msgpack.packb(d))
+
+
+def test_bad_proximity_is_refused_naming_the_field():
+    import msgpack
+
+    d = P.to_wire(_sense(((1.0, 0.0),))) | {"schema": "hunt.Sense", "version": P.SCHEMA_VERSION}
+    for bad, field in (([[1.0, 0.0, 2.0]], "proximity.0."), ([[math.inf, 0.0]], "proximity.0..0.")):
+        with pytest.raises(P.ProtocolError, match=f"field '{field}"):
+            P.decode(msgpack.packb(d | {"proximity": bad}))
