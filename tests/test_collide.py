@@ -284,3 +284,42 @@ def test_bad_proximity_is_refused_naming_the_field():
     for bad, field in (([[1.0, 0.0, 2.0]], "proximity.0."), ([[math.inf, 0.0]], "proximity.0..0.")):
         with pytest.raises(P.ProtocolError, match=f"field '{field}"):
             P.decode(msgpack.packb(d | {"proximity": bad}))
+
+
+# ------------------------------------------------------------------------------ hunt up
+
+
+@pytest.mark.slow
+def test_contact_and_sensing_in_lockstep_hunt_up_equal_hunt_sim_bit_for_bit(tmp_path):
+    """The crash with the safety layer on (it acts on the proximity returns before the
+    contact): `hunt up --clock lockstep` equals `hunt sim`, contact included; the recording
+    gives the same collisions to `hunt report`; the world warns of the contact."""
+    import json
+    import os
+    import uuid
+
+    from tests.runtime_helpers import Procs, no_traceback
+
+    common = ["crash", "--set", "control.safety=true", "--json"]
+    a, b, rec = tmp_path / "up.npz", tmp_path / "sim.npz", tmp_path / "crash.mcap"
+    with Procs(tmp_path) as group:
+        up = group.start("up", "up", *common, "--clock", "lockstep", "--run",
+                         f"crash-{os.getpid()}-{uuid.uuid4().hex[:6]}", "--record", rec, "--trajectory", a)
+        assert up.wait(90.0) == 0, up.stderr()[-3000:]
+        sim = group.start("sim", "sim", *common, "--trajectory", b)
+        assert sim.wait(60.0) == 0, sim.stderr()[-3000:]
+        report = group.start("report", "report", rec, "--json")
+        assert report.wait(60.0) == 0, report.stderr()[-3000:]
+        no_traceback(up, sim, report)
+    with np.load(a) as x, np.load(b) as y:
+        for name in ("t", "robots", "target"):
+            assert np.array_equal(x[name], y[name], equal_nan=True), name
+
+    def summary(p):
+        return json.loads([ln for ln in p.stdout().splitlines() if ln.startswith("{")][-1])
+
+    s_up, s_sim, s_rep = summary(up), summary(sim), summary(report)
+    assert len(s_sim["collisions"]) == 1 and s_sim["collisions"][0]["bodies"] == [0, 1]
+    assert s_up["collisions"] == s_sim["collisions"] == s_rep["collisions"]
+    assert s_up["min_clearance_m"] == s_sim["min_clearance_m"] == s_rep["min_clearance_m"]
+    assert "contact at t = 1.25 s: robot 0 and robot 1 touched" in up.stderr()
