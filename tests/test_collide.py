@@ -107,6 +107,27 @@ def test_min_clearance_over_a_log_is_the_smallest_pair():
     assert collide.min_clearance(robots, target, HL, HW, R) == pytest.approx(0.4, abs=EXACT)
 
 
+def test_min_clearance_equals_brute_force_over_every_pair_and_tick():
+    rng = np.random.default_rng(7)
+    K, N = 300, 6
+    robots = rng.uniform(-6.0, 6.0, (K, N, 8))
+    robots[20:90, 2] = np.nan  # a robot absent for a while
+    target = np.zeros((K, 4))
+    target[:, 0], target[:, 2] = rng.uniform(-6.0, 6.0, K), rng.uniform(-6.0, 6.0, K)
+    p = robots[..., [0, 2, 4]]
+    iu, ju = np.triu_indices(N, 1)
+    with np.errstate(invalid="ignore"):
+        brute = min(np.nanmin(collide.rect_rect_np(p[:, iu], p[:, ju], HL, HW)),
+                    np.nanmin(collide.rect_disc_np(p, target[:, None, 0], target[:, None, 2], R, HL, HW)))
+    assert collide.min_clearance(robots, target, HL, HW, R) == brute
+    far = robots.copy()
+    far[..., 0] += np.arange(N) * 100.0  # every pair far apart: the filter skips almost all
+    with np.errstate(invalid="ignore"):
+        brute = min(np.nanmin(collide.rect_rect_np(far[..., [0, 2, 4]][:, iu], far[..., [0, 2, 4]][:, ju], HL, HW)),
+                    np.nanmin(collide.rect_disc_np(far[..., [0, 2, 4]], target[:, None, 0], target[:, None, 2], R, HL, HW)))
+    assert collide.min_clearance(far, target, HL, HW, R) == brute
+
+
 # ------------------------------------------------------------------------------ contact
 
 

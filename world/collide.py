@@ -154,30 +154,38 @@ def rect_disc_np(a: np.ndarray, cx, cy, r: float, hl: float, hw: float) -> np.nd
     return _point_rect_np(cx, cy, a[..., 0], a[..., 1], np.cos(ath), np.sin(ath), hl, hw) - r
 
 
-def min_clearance(robots: np.ndarray, target: np.ndarray, hl: float, hw: float, r: float,
-                  chunk: int = 4096) -> float | None:
+def min_clearance(robots: np.ndarray, target: np.ndarray, hl: float, hw: float, r: float) -> float | None:
     """Smallest signed footprint distance over ticks and body pairs (robot-robot, robot-target).
 
     robots (K, N, 8) true states (NaN while absent), target (K, 4). None when no pair is
-    ever present together."""
+    ever present together. The exact test runs only on (tick, pair)s whose centre distance
+    allows a value below the least upper bound found from centre distances (a car pair's
+    clearance lies within [c - 2 rc, c - 2 hw], c the centre distance, rc the half-diagonal;
+    a car and the disc within [c - rc - r, c - hw - r])."""
     K, N = robots.shape[:2]
     if K == 0 or N == 0:
         return None
+    rc = math.hypot(hl, hw)
+    xy = robots[..., [0, 2]]
     pose = robots[..., [0, 2, 4]]
-    best = math.inf
-    iu, ju = np.triu_indices(N, 1)
-    for s in range(0, K, chunk):
-        p = pose[s : s + chunk]
-        tg = target[s : s + chunk]
-        with np.errstate(invalid="ignore"):
-            dt = rect_disc_np(p, tg[:, None, 0], tg[:, None, 2], r, hl, hw)
-            vals = [dt[np.isfinite(dt)]]
-            if iu.size:
-                dr = rect_rect_np(p[:, iu], p[:, ju], hl, hw)
-                vals.append(dr[np.isfinite(dr)])
-        v = np.concatenate(vals)
-        if v.size:
-            best = min(best, float(v.min()))
+    with np.errstate(invalid="ignore"):
+        ct = np.hypot(xy[..., 0] - target[:, None, 0], xy[..., 1] - target[:, None, 2])  # (K, N)
+        iu, ju = np.triu_indices(N, 1)
+        cr = np.hypot(*(xy[:, ju] - xy[:, iu]).transpose(2, 0, 1)) if iu.size else np.empty((K, 0))
+        ubs = [np.nanmin(ct) - hw - r if np.isfinite(ct).any() else math.inf,
+               np.nanmin(cr) - 2.0 * hw if np.isfinite(cr).any() else math.inf]
+        ub = min(ubs)
+        if not math.isfinite(ub):
+            return None
+        best = math.inf
+        k, i = np.nonzero(ct - rc - r <= ub)
+        if k.size:
+            d = rect_disc_np(pose[k, i], target[k, 0], target[k, 2], r, hl, hw)
+            best = min(best, float(np.nanmin(d)))
+        k, p = np.nonzero(cr - 2.0 * rc <= ub)
+        if k.size:
+            d = rect_rect_np(pose[k, iu[p]], pose[k, ju[p]], hl, hw)
+            best = min(best, float(np.nanmin(d)))
     return best if math.isfinite(best) else None
 
 
