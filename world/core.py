@@ -182,30 +182,38 @@ class World:
         R = s.proximity_radius_m
         hl, hw, r_t = self.hl, self.hw, self.r_t
         T = self.target.tolist()
-        poses = {i: (X[0], X[2], math.cos(X[4]), math.sin(X[4])) for i, X in
-                 ((i, self.robots[i].tolist()) for i in self.ids())}
-        reach = R + self.rc
-        out = {}
-        for i, (x, y, _, _) in poses.items():
-            seen = []
-            for j, (bx, by, c, sn) in poses.items():
-                if j != i and abs(bx - x) <= reach and abs(by - y) <= reach:
-                    qx, qy = collide.nearest_point_rect(x, y, bx, by, c, sn, hl, hw)
+        tx, ty = T[0], T[2]
+        ids = self.ids()
+        states = [self.robots[i].tolist() for i in ids]
+        reach = R + self.rc  # a car whose centre is farther than this (per axis) is out of range
+        seen: dict[int, list] = {}
+        n = len(ids)
+        for a in range(n):
+            Xa = states[a]
+            xa, ya = Xa[0], Xa[2]
+            for b in range(a + 1, n):
+                Xb = states[b]
+                xb, yb = Xb[0], Xb[2]
+                if abs(xb - xa) > reach or abs(yb - ya) > reach:
+                    continue
+                for (i, x, y), (X, bx, by) in (((ids[a], xa, ya), (Xb, xb, yb)), ((ids[b], xb, yb), (Xa, xa, ya))):
+                    qx, qy = collide.nearest_point_rect(x, y, bx, by, math.cos(X[4]), math.sin(X[4]), hl, hw)
                     rho = math.hypot(qx - x, qy - y)
                     if rho <= R:
-                        seen.append((rho, math.atan2(qy - y, qx - x)))
-            dx, dy = T[0] - x, T[2] - y
-            dc = math.hypot(dx, dy)
-            if dc - r_t <= R:
-                rho = max(dc - r_t, 0.0)
-                seen.append((rho, math.atan2(dy, dx)))
-            if seen:
-                seen.sort()
-                w = self.rng_prox[i].standard_normal(2 * len(seen)).tolist()
-                out[i] = tuple(
-                    (max(0.0, rho + s.sigma_prox_R * w[2 * n]), psi + s.sigma_prox_psi * w[2 * n + 1])
-                    for n, (rho, psi) in enumerate(seen)
-                )
+                        seen.setdefault(i, []).append((rho, math.atan2(qy - y, qx - x)))
+            dx, dy = tx - xa, ty - ya
+            if abs(dx) <= R + r_t and abs(dy) <= R + r_t:
+                dc = math.hypot(dx, dy)
+                if dc - r_t <= R:
+                    seen.setdefault(ids[a], []).append((max(dc - r_t, 0.0), math.atan2(dy, dx)))
+        out = {}
+        for i in sorted(seen):
+            ret = sorted(seen[i])
+            w = self.rng_prox[i].standard_normal(2 * len(ret)).tolist()
+            out[i] = tuple(
+                (max(0.0, rho + s.sigma_prox_R * w[2 * k]), psi + s.sigma_prox_psi * w[2 * k + 1])
+                for k, (rho, psi) in enumerate(ret)
+            )
         return out
 
     def radio(self, radios: list[Radio]) -> None:
@@ -313,22 +321,25 @@ class World:
         c = self.sc.contact
         hl, hw, r_t = self.hl, self.hw, self.r_t
         T = collide.TARGET
-        new = {i: (X[0], X[2], X[4]) for i, X in zip(ids, states)}
-        new[T] = (target[0], target[2], None)
         reach = 2.0 * self.rc + c.release_m
         reach_t = self.rc + r_t + c.release_m
+        tx, ty = target[0], target[2]
         near = []  # (a, b) with a < b whose bounding circles come within release_m
-        for n, a in enumerate(ids):
-            ax, ay, _ = new[a]
-            if math.hypot(target[0] - ax, target[2] - ay) <= reach_t:
-                near.append((T, a))
-            for b in ids[n + 1:]:
-                bx, by, _ = new[b]
-                if abs(bx - ax) <= reach and abs(by - ay) <= reach:
-                    near.append((a, b))
+        n = len(ids)
+        for m in range(n):
+            Xa = states[m]
+            ax, ay = Xa[0], Xa[2]
+            if abs(tx - ax) <= reach_t and abs(ty - ay) <= reach_t and math.hypot(tx - ax, ty - ay) <= reach_t:
+                near.append((T, ids[m]))
+            for q in range(m + 1, n):
+                Xb = states[q]
+                if abs(Xb[0] - ax) <= reach and abs(Xb[2] - ay) <= reach:
+                    near.append((ids[m], ids[q]))
         if not near and not self.in_contact:
             self.new_contacts = ()
             return
+        new = {i: (X[0], X[2], X[4]) for i, X in zip(ids, states)}
+        new[T] = (tx, ty, None)
         dist = {p: collide.signed_distance(new[p[0]], new[p[1]], hl, hw, r_t) for p in near}
         hits = [p for p, dd in dist.items() if dd < 0.0]
         vel = {i: (X[1], X[3]) for i, X in zip(ids, states)}
