@@ -1,7 +1,8 @@
 """Issue 14's seed sweep: contacts and clearance before and after bodies, with issue 2's metrics.
 
     nice python3 -m benchmarks.bench_contacts [--seeds 1-20] [--partition-seeds 1-10]
-        [--robots 4,6,8] [--modes hunt,cover] [--jobs 2] [--json FILE]
+        [--robots 4,6,8] [--modes hunt,cover] [--settings before,after] [--no-partition]
+        [--jobs 2] [--json FILE]
 
 For hunt and cover with 4, 6 and 8 robots (seeds 1-20) and the radio partition of
 docs/RELIABILITY.md (hunt, 4 robots, {0,1} | {2,3} over 40-60 s, window 80-120 s; seeds
@@ -81,14 +82,18 @@ def main(argv=None) -> int:
     ap.add_argument("--robots", default="4,6,8", help="group sizes (default: 4,6,8)")
     ap.add_argument("--modes", default="hunt,cover", help="built-in scenarios (default: hunt,cover)")
     ap.add_argument("--jobs", type=int, default=2, help="worker processes (default: 2)")
+    ap.add_argument("--settings", default="before,after", help="which settings to run (default: before,after)")
+    ap.add_argument("--no-partition", action="store_true", help="leave out the radio-partition group")
     ap.add_argument("--json", metavar="FILE", help="also write every summary to FILE")
     args = ap.parse_args(argv)
     seeds, pseeds = parse_seeds(args.seeds), parse_seeds(args.partition_seeds)
     groups = [(f"{m} {n}", m, n, seeds, []) for m in args.modes.split(",") for n in map(int, args.robots.split(","))]
-    groups.append(("partition (hunt 4)", "hunt", 4, pseeds, PARTITION))
+    if not args.no_partition:
+        groups.append(("partition (hunt 4)", "hunt", 4, pseeds, PARTITION))
+    settings = [st for st in (("before", BEFORE), ("after", [])) if st[0] in args.settings.split(",")]
     jobs = [(g, setting, m, n, sd, extra + sets)
             for g, m, n, sds, extra in groups
-            for setting, sets in (("before", BEFORE), ("after", []))
+            for setting, sets in settings
             for sd in sds]
     t0 = time.monotonic()
     with mp.get_context("spawn").Pool(args.jobs) as pool:
@@ -103,7 +108,7 @@ def main(argv=None) -> int:
           "max centre speed m/s | tunnelling bound V dt/2 m |")
     print("|---" * 15 + "|")
     for g, *_ in groups:
-        for setting in ("before", "after"):
+        for setting, _ in settings:
             print(row(g, setting, table[(g, setting)]))
     if args.json:
         with open(args.json, "w") as f:

@@ -321,9 +321,14 @@ class World:
         c = self.sc.contact
         hl, hw, r_t = self.hl, self.hw, self.r_t
         T = collide.TARGET
-        reach = 2.0 * self.rc + c.release_m
-        reach_t = self.rc + r_t + c.release_m
         tx, ty = target[0], target[2]
+        # pairs near at t_k+1, or near enough for a body moved back towards its pose at t_k
+        # to reach the other: the margin grows by twice the largest step of any body
+        step = math.hypot(tx - target0[0], ty - target0[2])
+        for X, X0 in zip(states, before):
+            step = max(step, abs(X[0] - X0[0]) + abs(X[2] - X0[2]))
+        reach = 2.0 * self.rc + c.release_m + 2.0 * step
+        reach_t = self.rc + r_t + c.release_m + 2.0 * step
         near = []  # (a, b) with a < b whose bounding circles come within release_m
         n = len(ids)
         for m in range(n):
