@@ -191,6 +191,16 @@ def test_the_stop_keeps_three_bodies_apart():
     assert all(speed <= 2 * (speed0 + 0.05 * 40 * 1.0) for *_, speed in w.contacts)
 
 
+def test_the_stop_settles_bodies_that_push_each_other_back_in_turn():
+    """Cover with 8 robots, seed 13: at t = 5.05 s robot 0 touches robots 4 and 7 at once;
+    moving it back for one pair pushed it into the other, round after round (before the
+    fix the last round left 0 and 7 overlapping by 0.2 m). No footprint overlaps at any tick."""
+    log = run(load_scenario("cover", robots=8, seed=13, duration=6.0))
+    s = summarize(log)
+    assert [c["bodies"] for c in s["collisions"]] == [[0, 7], [0, 4]], s["collisions"]
+    assert s["min_clearance_m"] >= 0.0, s["min_clearance_m"]
+
+
 # ------------------------------------------------------------------------------ proximity
 
 

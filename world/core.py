@@ -313,8 +313,8 @@ class World:
         last fraction at which the pair does not overlap (bisection), and every velocity
         (x_dot, y_dot, theta_dot, v; the target's x_dot, y_dot) is set to 0 - a perfectly
         inelastic stop, so no energy is created and no overlap remains (a stopped body that
-        now overlaps a third one is moved back again, at most 8 rounds, then to its pose at
-        t_k). A pair that already overlapped at t_k (e.g. with response "none") is left as it
+        now overlaps a third one is moved back again; after 8 such rounds every body of a
+        pair still overlapping goes back to its pose at t_k, until none overlaps). A pair that already overlapped at t_k (e.g. with response "none") is left as it
         is. Each pair that touches and was not in contact gives one event (t_k+1, a, b,
         |relative centre velocity| at t_k+1 before the response); the pair stays in contact
         until its clearance exceeds contact.release_m."""
@@ -361,12 +361,12 @@ class World:
             cur = dict(new)
             stopped: set[int] = set()
             todo = hits
-            for round_ in range(9):
+            for round_ in range(8):
                 moved = set()
                 for a, b in todo:
                     if collide.signed_distance(old[a], old[b], hl, hw, r_t) < 0.0:
                         continue  # overlapping already at t_k: nothing to go back to
-                    f = 0.0 if round_ == 8 else collide.first_touch(old[a], cur[a], old[b], cur[b], hl, hw, r_t)
+                    f = collide.first_touch(old[a], cur[a], old[b], cur[b], hl, hw, r_t)
                     for x in (a, b):
                         cur[x] = collide._lerp_pose(old[x], cur[x], f)
                         moved.add(x)
@@ -378,6 +378,13 @@ class World:
                         and collide.signed_distance(old[p[0]], old[p[1]], hl, hw, r_t) >= 0.0]
                 if not todo:
                     break
+            while todo:  # not settled in 8 rounds (bodies pushing each other back in turn):
+                for a, b in todo:  # the bodies of each pair still overlapping go back to t_k
+                    cur[a], cur[b] = old[a], old[b]
+                    stopped |= {a, b}
+                todo = [p for p in near if collide.signed_distance(cur[p[0]], cur[p[1]], hl, hw, r_t) < 0.0
+                        and collide.signed_distance(old[p[0]], old[p[1]], hl, hw, r_t) >= 0.0
+                        and (cur[p[0]] != old[p[0]] or cur[p[1]] != old[p[1]])]
             index = {i: n for n, i in enumerate(ids)}
             for x in stopped:
                 px, py, th = cur[x]
