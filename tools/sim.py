@@ -14,7 +14,7 @@ import numpy as np
 
 from agent.brain import Brain
 from agent.params import Scenario
-from tools.runlog import RunLog
+from tools.runlog import RunLog, contact_dict
 from world.core import World
 
 
@@ -41,6 +41,7 @@ class LogBuilder:
         self.est_target = np.full((K, N, 4), nan)
         self.est_force = np.full((K, N, 2), nan)
         self.membership: list[dict] = []
+        self.contacts: list[dict] = []
         self._clear()
 
     def _clear(self) -> None:
@@ -130,6 +131,7 @@ class LogBuilder:
             est_target=self.est_target,
             est_force=self.est_force,
             membership=self.membership,
+            contacts=self.contacts,
             **RunLog.facts(sc, clock),
         )
 
@@ -196,4 +198,6 @@ def run(sc: Scenario, status=None) -> RunLog:
         world.radio(radios)
         world.step(commands)
         log.tau_row(k, world)
+        if world.new_contacts:
+            log.contacts += [contact_dict(c) for c in world.new_contacts]
     return log.build()
