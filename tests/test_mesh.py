@@ -37,7 +37,7 @@ import pytest
 from tests.netns import Hosts, namespaces_left, read_capture, unavailable_reason
 from tests.runtime_helpers import Procs, no_traceback, wait_for
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the quick pass (-m "not slow") leaves them out too
 
 REPO = Path(__file__).resolve().parents[1]
 LOCAL = "tcp/127.0.0.1:7447"  # every host's router, for the processes of that host

@@ -24,7 +24,7 @@ import pytest
 from tests.test_compose import image  # noqa: F401  (the fixture: engine checked, image built)
 from tools.launcher import free_port
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.slow]  # the quick pass (-m "not slow") leaves them out too
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY_TIMEOUT_S = 120.0

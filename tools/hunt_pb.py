@@ -16,6 +16,8 @@ messages below. Field numbers follow the dataclass field order (1, 2, ...). Type
                             (hunt.FloatRow {repeated float values = 1} in SINGLE_PRECISION types)
     tuple[Reception, ...]   repeated hunt.Reception {sender, rss, psi, theta, v, phi, tau1, tau2}
     Truth.events            repeated hunt.Event {double t_s = 1; int64 robot = 2; string kind = 3}
+    Truth.contacts          repeated hunt.Contact {double t_s = 1; int64 a = 2; int64 b = 3; double speed = 4}
+                            (a or b = -1: the target)
 Every scalar field is written, zeros too (a reader sees exactly the value sent, -0.0 and NaN
 included). The writer is hand-rolled (struct); the reader is the protobuf package's decoder,
 so every read checks the writer against the official implementation.
@@ -51,10 +53,12 @@ SINGLE_PRECISION = frozenset({"Sense", "Radio"})
 _U64 = (1 << 64) - 1
 _RECEPTION_FIELDS = tuple(f.name for f in dataclasses.fields(Reception))
 _EVENT_FIELDS = (("t_s", "double"), ("robot", "int64"), ("kind", "string"))
+_CONTACT_FIELDS = (("t_s", "double"), ("a", "int64"), ("b", "int64"), ("speed", "double"))
 _ROW_FIELDS = {("Truth", "events")}  # heterogeneous tuples: hunt.Event
+_CONTACT_ROWS = {("Truth", "contacts")}  # (t_s, body a, body b, relative speed): hunt.Contact
 
 # field kinds
-_INT, _BOOL, _FLOAT, _STR, _JSON, _FLOATS, _OPT_FLOATS, _INTS, _ROWS, _RECEPTIONS, _EVENTS = range(11)
+_INT, _BOOL, _FLOAT, _STR, _JSON, _FLOATS, _OPT_FLOATS, _INTS, _ROWS, _RECEPTIONS, _EVENTS, _CONTACTS = range(12)
 _FD = descriptor_pb2.FieldDescriptorProto
 
 
@@ -77,6 +81,8 @@ def _kind(type_name: str, name: str, tp) -> int:
                 return _RECEPTIONS
             if (type_name, name) in _ROW_FIELDS:
                 return _EVENTS
+            if (type_name, name) in _CONTACT_ROWS:
+                return _CONTACTS
             if typing.get_origin(item) is tuple and all(a in (float, Ellipsis) for a in typing.get_args(item)):
                 return _ROWS
         elif all(a is float for a in args):
@@ -120,6 +126,9 @@ def _file() -> descriptor_pb2.FileDescriptorProto:
     ev = fd.message_type.add(name="Event")
     for i, (name, t) in enumerate(_EVENT_FIELDS, start=1):
         _field(ev, name, i, {"double": dbl, "int64": _FD.TYPE_INT64, "string": _FD.TYPE_STRING}[t])
+    ct = fd.message_type.add(name="Contact")
+    for i, (name, t) in enumerate(_CONTACT_FIELDS, start=1):
+        _field(ct, name, i, {"double": dbl, "int64": _FD.TYPE_INT64}[t])
     for type_name, kinds in KINDS.items():
         single = type_name in SINGLE_PRECISION
         real = flt if single else dbl
@@ -144,6 +153,8 @@ def _file() -> descriptor_pb2.FileDescriptorProto:
                        ".hunt.FloatReception" if single else ".hunt.Reception")
             elif kind == _EVENTS:
                 _field(m, name, number, _FD.TYPE_MESSAGE, rep, ".hunt.Event")
+            elif kind == _CONTACTS:
+                _field(m, name, number, _FD.TYPE_MESSAGE, rep, ".hunt.Contact")
     return fd
 
 
@@ -258,6 +269,13 @@ def _field_writer(kind: int, name: str, number: int, single: bool):
             return b"".join(_len_field(ltag, head.pack(0x09, t_s) + b"\x10" + _varint(robot)
                                        + _len_field(b"\x1a", what.encode())) for t_s, robot, what in v)
         return events
+    if kind == _CONTACTS:
+        first, last = struct.Struct("<Bd"), struct.Struct("<Bd")
+
+        def contacts(v) -> bytes:
+            return b"".join(_len_field(ltag, first.pack(0x09, t_s) + b"\x10" + _varint(a) + b"\x18" + _varint(b)
+                                       + last.pack(0x21, speed)) for t_s, a, b, speed in v)
+        return contacts
     raise TypeError(f"no writer for field {name} of kind {kind}")
 
 
@@ -316,6 +334,8 @@ def _wire(type_name: str, pb) -> dict:
             body[name] = [[getattr(r, f) for f in _RECEPTION_FIELDS] for r in v]
         elif kind == _EVENTS:
             body[name] = [[e.t_s, e.robot, e.kind] for e in v]
+        elif kind == _CONTACTS:
+            body[name] = [[c.t_s, c.a, c.b, c.speed] for c in v]
         elif kind == _JSON:
             try:
                 body[name] = json.loads(v) if v else None

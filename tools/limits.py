@@ -77,14 +77,16 @@ def worst_case_sizes(max_robots: int) -> dict[str, int]:
     rec = Reception(_ID, _F, _F, _F, _F, _F, _F, _F)
     seq, stamp = _K, -(2**63)
     msgs = {
-        "sense": P.Sense(_ID, _K, _F, _F, _F, _F, (_F, _F), (_F, _F), (_F, _F), (_F, _F), (rec,) * (n - 1), _ID),
+        # a proximity return per other body (robots and the target), a contact per robot
+        "sense": P.Sense(_ID, _K, _F, _F, _F, _F, (_F, _F), (_F, _F), (_F, _F), (_F, _F), (rec,) * (n - 1), _ID,
+                         proximity=((_F, _F),) * n),
         "actuate": P.Actuate(_ID, _K, (_F, _F)),
         "radio": P.Radio(_ID, _K, _F, _F, _F, (_F, _F)),
         "estimate": P.Estimate(_ID, _K, ids[:-1], ((_F, _F),) * (n - 1), (_F,) * 4, (_F, _F)),
         "stats": P.Stats(_K, _K, _K, _F, _F, _F, _K),
         "clock": P.Clock(_K, _F, "running", ids),
         "truth": P.Truth(_K, _F, ids, ((_F,) * 8,) * n, ((_F, _F),) * n, ((_F, _F),) * n, (_F,) * 4, (_F, _F),
-                         ((_F, _ID, "leave"),) * n),
+                         ((_F, _ID, "leave"),) * n, contacts=((_F, _ID, _ID, _F),) * n),
         "world-stats": P.Stats(_K, _K, _K, _F, _F, _F, _K),
         "log": P.LogLine("warning", "x" * 64, "\U0001F916" * 4096),  # 4096 characters of 4 bytes
         "join": P.JoinRequest(_ID, "x" * 256),

@@ -133,6 +133,10 @@ def _none_to_nan(value):
     return value
 
 
+# fields added after format-1 files were written (issue 14): absent there, empty lists then
+_ADDED_FIELDS = {"Sense": ("proximity",), "Truth": ("contacts",)}
+
+
 def message_from_json(schema: str, data: bytes, seq: int = 0, stamp_ns: int = 0):
     """The protocol message of a raw channel's JSON, validated by `protocol.decode` (null in a
     NaN field -> NaN). Raises protocol.ProtocolError naming the field."""
@@ -144,6 +148,8 @@ def message_from_json(schema: str, data: bytes, seq: int = 0, stamp_ns: int = 0)
         raise P.ProtocolError("field '<message>': expected a JSON object")
     name = schema.removeprefix("hunt.")
     envelope = {"schema": schema, "version": P.SCHEMA_VERSION, "seq": int(seq), "stamp_ns": int(stamp_ns)}
+    for key in _ADDED_FIELDS.get(name, ()):  # a file older than the field: it held none
+        body.setdefault(key, [])
     try:
         for key in _nan_fields(name) & set(body):
             body[key] = _none_to_nan(body[key])
