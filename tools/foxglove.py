@@ -163,7 +163,9 @@ class SceneParams:
         if sc is None:
             return cls()
         length = float(sc.robot.L)
-        return cls(robot_length_m=length, robot_width_m=0.5 * length, robot_height_m=0.25 * length)
+        # the footprints the world collides (issue 14): robot.width_m, the target's radius_m
+        return cls(robot_length_m=length, robot_width_m=float(sc.robot.width_m), robot_height_m=0.25 * length,
+                   target_diameter_m=2.0 * float(sc.target.radius_m))
 
 
 def robot_id(r: int) -> str:
