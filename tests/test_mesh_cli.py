@@ -58,6 +58,16 @@ def test_a_plain_tcp_link_to_another_host_needs_insecure(capsys):
     assert "--insecure" in line
 
 
+@pytest.mark.parametrize("command", [["agent"], ["world", "hunt"], ["record", "out.mcap"]])
+def test_a_client_link_to_another_hosts_address_needs_insecure(capsys, command):
+    """World, agent and recorder talk to their own host's router: tcp/ to an address this host
+    does not have (TEST-NET-1) is refused before any session opens; loopback and names pass."""
+    err = error_of(capsys, *command, "--connect", "tcp/192.0.2.9:7447")
+    assert "--connect tcp/192.0.2.9:7447: 192.0.2.9 is not an address of this host" in err and "--insecure" in err
+    assert cli._local_address("127.0.0.1") and cli._local_address("::1") and not cli._local_address("192.0.2.9")
+    assert not cli._local_address("router")  # a name: _check_client_link lets it through (compose)
+
+
 def test_tls_endpoints_need_the_three_tls_files(capsys, creds):
     assert "--tls-ca" in error_of(capsys, "router", "--listen", "tls/127.0.0.1:7448")
     assert "go together" in error_of(capsys, "router", "--tls-ca", str(creds / "tls" / "ca.pem"))

@@ -130,6 +130,57 @@ def _auth_args(p: argparse.ArgumentParser) -> None:
         "the file $HUNT_ZENOH_PASSWORD_FILE); there is no password option: a command line is "
         "visible to every user of the machine",
     )
+    p.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow --connect tcp/ADDRESS to an address of another host (default: refused: such a "
+        "link carries every message in clear; connect to the router of this host)",
+    )
+
+
+def _local_address(host: str) -> bool:
+    """True for a loopback address or one of this host's own (it can be bound here)."""
+    import ipaddress
+    import socket
+
+    if _is_loopback(host):
+        return True
+    try:
+        ip = ipaddress.ip_address(host)
+    except ValueError:
+        return False
+    try:
+        with socket.socket(socket.AF_INET6 if ip.version == 6 else socket.AF_INET) as s:
+            s.bind((str(ip), 0))
+        return True
+    except OSError:
+        return False
+
+
+def _check_client_link(args: argparse.Namespace) -> None:
+    """A world, agent or recorder talks to the router of its own host (README "Several
+    machines"): a plain tcp/ link to an address of another host carries every message in clear,
+    so it needs --insecure. A host name is taken as given (compose's service names are names)."""
+    from tools.launcher import endpoint_address
+
+    ep = args.connect
+    if not ep.startswith("tcp/") or getattr(args, "insecure", False):
+        return
+    try:
+        host, _ = endpoint_address(ep, ("tcp", "tls"))
+    except ValueError:
+        return  # zenoh says what is wrong with it
+    try:
+        import ipaddress
+
+        ipaddress.ip_address(host)
+    except ValueError:
+        return
+    if not _local_address(host):
+        raise UsageError(f"--connect {ep}: {host} is not an address of this host, and a plain tcp/ link to "
+                         "another host carries every message, truth and passwords included, in clear; connect "
+                         "to the router of this host (routers link with tls/, README \"Several machines\") "
+                         "or pass --insecure")
 
 
 def _apply_credentials(args: argparse.Namespace) -> None:
@@ -765,6 +816,7 @@ def cmd_world(args: argparse.Namespace) -> int:
     scenario = _load(args)
     _positive("--deadline-s", args.deadline_s)
     _positive("--rate", args.rate)
+    _check_client_link(args)
     _apply_credentials(args)
     from world.node import main as world_main
 
@@ -775,6 +827,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     if args.id is not None and args.id < 0:
         raise UsageError(f"--id must be >= 0, got {args.id}")
     _positive("--world-grace-s", args.world_grace_s)
+    _check_client_link(args)
     _apply_credentials(args)
     _id_from_user(args)
     from agent.node import main as agent_main
@@ -795,6 +848,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise UsageError(f"--grace-s must be >= 0, got {args.grace_s}")
     _positive("--flush-interval-s", args.flush_interval_s)
     _check_live(args)
+    _check_client_link(args)
     _apply_credentials(args)
     from tools.recorder import main as record_main
 
