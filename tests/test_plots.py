@@ -273,7 +273,7 @@ def test_gif_legend_covers_no_data(tmp_path, monkeypatch):
 
     checked = []
 
-    class Frames:  # stands in for PillowWriter: draws and checks each frame instead of saving
+    class Frames:  # stands in for plots.GifWriter: draws and checks each frame instead of saving
         def __init__(self, fps):
             pass
 
@@ -295,6 +295,6 @@ def test_gif_legend_covers_no_data(tmp_path, monkeypatch):
     log = circling_log(4)  # robot 0 starts in the top right corner, crosses the view
     log.robots[:, 0, 0] = np.linspace(30.0, -20.0, K)
     log.robots[:, 0, 2] = np.linspace(25.0, -25.0, K)
-    monkeypatch.setattr(plots.animation, "PillowWriter", Frames)
+    monkeypatch.setattr(plots, "GifWriter", Frames)
     plots.animate(log, tmp_path / "run.gif", max_frames=6)
     assert len(checked) == 6

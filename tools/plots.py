@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import matplotlib
@@ -35,7 +36,6 @@ import matplotlib
 matplotlib.use("Agg")
 
 import numpy as np  # noqa: E402
-from matplotlib import animation  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.collections import PolyCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
@@ -528,6 +528,39 @@ def gif_ticks(k: int, stride: int | None = None, max_frames: int = MAX_GIF_FRAME
     return np.arange(0, k, step)
 
 
+class GifWriter:
+    """matplotlib's PillowWriter interface (`saving`, `grab_frame`), drawn by blitting: the
+    figure without its animated artists once (axes, ticks, labels, legend: most of a frame's
+    drawing), then per frame that background and the animated artists only. 201 frames of a
+    20 s run: 17.8 s with PillowWriter (a whole savefig per frame), measured."""
+
+    def __init__(self, fps: int):
+        self.fps = fps
+
+    @contextmanager
+    def saving(self, fig, path, dpi):
+        from PIL import Image
+
+        self._Image = Image
+        fig.set_dpi(dpi)
+        canvas = fig.canvas
+        canvas.draw()  # everything but the animated artists
+        self.fig, self.bg, self.frames = fig, canvas.copy_from_bbox(fig.bbox), []
+        self.animated = [a for a in fig.findobj() if a.get_animated()]
+        yield self
+        if self.frames:
+            self.frames[0].save(path, save_all=True, append_images=self.frames[1:],
+                                duration=int(1000 / self.fps), loop=0)
+
+    def grab_frame(self) -> None:
+        canvas = self.fig.canvas
+        canvas.restore_region(self.bg)
+        for a in self.animated:
+            self.fig.draw_artist(a)
+        w, h = canvas.get_width_height()
+        self.frames.append(self._Image.frombuffer("RGBA", (w, h), bytes(canvas.buffer_rgba()), "raw", "RGBA", 0, 1))
+
+
 def animate(log: RunLog, path_gif, fps: int = 10, stride: int | None = None,
             max_frames: int = MAX_GIF_FRAMES, status=None) -> Path:
     """GIF of the run: trails, car triangles by theta, the target star, the time.
@@ -572,7 +605,9 @@ def animate(log: RunLog, path_gif, fps: int = 10, stride: int | None = None,
         ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0,
                   fontsize="x-small")
 
-    writer = animation.PillowWriter(fps=fps)
+    for artist in (*trails.values(), target_trail, cars, star, title):
+        artist.set_animated(True)  # drawn per frame; the rest once (GifWriter)
+    writer = GifWriter(fps=fps)
     with writer.saving(fig, str(path), dpi=80):
         for f, k in enumerate(frames):
             upto = frames[: f + 1]
