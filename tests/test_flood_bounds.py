@@ -11,8 +11,8 @@ with, one time in eight, a msgpack list of 100 000 integers (~300 KB):
 * access control on: with robot 1's own credentials, on robot 1's own keys
   (robot/1/{actuate,radio,estimate,stats}, log/agent-1): a compromised robot.
 
-The flood runs at the issue's rate (BASE_HZ, ~12 000 payloads over 8 s) until the run's
-clock passes FAST_AT_S, then at 10x that rate through the evaluation window [60, 110] s.
+The flood: at the issue's rate (BASE_HZ = 1 500/s) from t = 20 s to t = 60 s, then at 10x
+that rate for the first 20 s of the evaluation window [60, 110] s (simulated seconds).
 What must hold (with the router's size and rate bounds of tools/limits.py on, as `hunt up`
 starts it): no robot but the flooding one is dropped, late commands < LATE_MAX of the
 robot-ticks, the encirclement error over the window < ENCIRCLE_MAX, the recorder's largest
@@ -46,7 +46,12 @@ FLOOD_SEED = 20261216  # garbage and its order
 ROBOTS = 4
 BASE_HZ = 1500.0  # payloads per second: the issue's ~12 000 over 8 s
 FAST_FACTOR = 10.0  # the second phase: 10x the issue's rate
-FAST_AT_S = 55.0  # s simulated: the 10x phase starts before the evaluation window [60, 110] s
+# the two phases, in simulated seconds (lockstep runs as fast as the machine: ~1 500 payloads
+# per wall second of the first phase, not the issue's 8 s of them, fit before the window):
+# the issue's rate from t = 20 s (its robots were dropped at t ~ 20 s) until the evaluation
+# window [60, 110] s begins, then 10x that rate for its first 20 s
+BASE_S = (20.0, 60.0)
+FAST_S = (60.0, 80.0)
 BIG_EVERY = 8  # one payload in eight is the ~300 KB list
 BIG_ITEMS = 100_000
 POOL = 300  # garbage payloads per key, cycled
@@ -61,8 +66,9 @@ GARBAGE_TOPICS = ("sense", "actuate", "radio", "clock")
 
 
 class Flooder:
-    """Publishes garbage on `keys` at BASE_HZ, then at FAST_FACTOR x BASE_HZ once the run's
-    clock passes FAST_AT_S, until stopped. Counts what it sent per phase and its duration."""
+    """Publishes garbage on `keys` at BASE_HZ while the run's clock is within BASE_S and at
+    FAST_FACTOR x BASE_HZ within FAST_S. Counts what it sent per phase and the wall time each
+    phase lasted."""
 
     def __init__(self, session, keys: list[tuple[str, str, int]], clock: ClockWatch, rng):
         from tests.runtime_helpers import garbage
@@ -77,20 +83,32 @@ class Flooder:
         self.clock = clock
         self.stop = threading.Event()
         self.sent = {"base": 0, "fast": 0}
-        self.span = {"base": [None, None], "fast": [None, None]}
+        self.wall = {"base": 0.0, "fast": 0.0}
         self.errors = 0
         self.thread = threading.Thread(target=self._run, daemon=True)
 
+    def _phase(self) -> str | None:
+        c = self.clock.latest()
+        t = c.t_s if c is not None else 0.0
+        if BASE_S[0] <= t < BASE_S[1]:
+            return "base"
+        if FAST_S[0] <= t < FAST_S[1]:
+            return "fast"
+        return None
+
     def _run(self) -> None:
         n = 0
-        phase, t0, n0 = "base", time.monotonic(), 0
-        self.span["base"][0] = t0
+        phase, t0, n0 = None, time.monotonic(), 0
         while not self.stop.is_set():
-            c = self.clock.latest()
-            if phase == "base" and c is not None and c.t_s >= FAST_AT_S:
+            now_phase = self._phase()
+            if now_phase != phase:
                 now = time.monotonic()
-                self.span["base"][1] = self.span["fast"][0] = now
-                phase, t0, n0 = "fast", now, 0
+                if phase is not None:
+                    self.wall[phase] += now - t0
+                phase, t0, n0 = now_phase, now, 0
+            if phase is None:
+                time.sleep(0.005)
+                continue
             hz = BASE_HZ * (FAST_FACTOR if phase == "fast" else 1.0)
             key = self.keys[n % len(self.keys)]
             data = self.big if n % BIG_EVERY == BIG_EVERY - 1 else self.pools[key][(n // len(self.keys)) % POOL]
@@ -104,11 +122,11 @@ class Flooder:
             wait = t0 + n0 / hz - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-        self.span[phase][1] = time.monotonic()
+        if phase is not None:
+            self.wall[phase] += time.monotonic() - t0
 
     def rate(self, phase: str) -> float:
-        a, b = self.span[phase]
-        return self.sent[phase] / (b - a) if a is not None and b is not None and b > a else 0.0
+        return self.sent[phase] / self.wall[phase] if self.wall[phase] > 0 else 0.0
 
 
 def _flood_keys(run: str, acl: bool) -> list[tuple[str, str, int]]:
@@ -189,7 +207,7 @@ def test_a_flood_at_1x_and_10x_does_not_empty_the_swarm(procs, run_name, tmp_pat
     assert flooder.errors == 0
     assert flooder.rate("base") >= MIN_RATE_SHARE * BASE_HZ, flooder.rate("base")
     assert flooder.rate("fast") >= MIN_RATE_SHARE * BASE_HZ * FAST_FACTOR, flooder.rate("fast")
-    assert flooder.sent["fast"] > 0 and flooder.sent["base"] > 0
+    assert flooder.sent["base"] > 0 and flooder.sent["fast"] > 0
     assert set(dropped) <= ({1} if acl else set()), f"robots dropped: {dropped}\n{world.stderr()[-3000:]}"
     assert late < LATE_MAX * robot_ticks, f"{late} late commands of {robot_ticks} robot-ticks"
     assert summary["encirclement_error"] < ENCIRCLE_MAX, summary["encirclement_error"]
