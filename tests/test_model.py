@@ -37,6 +37,7 @@ ACT_CLOSED_RTOL = 1e-9  # 60 steps of the recursion vs e^(k-1): round-off grows 
 DT = 0.05  # s, Table 1
 LONG_RUN_STEPS = 40000  # 2000 s at dt = 0.05
 LONG_RUN_TRAJECTORIES = 4  # integrated together as one (4, 8) batch
+EULER_STEPS = 4000  # 200 s: Euler's drift against RK4's over the whole LONG_RUN_STEPS
 # Speed governor of the long run: a fair random walk of tau2 in +-5 N drives |v| to 20-35 m/s
 # over 2000 s (theta_dot = v/2 at full lock, so omega dt ~ 1 and no fixed-step scheme is
 # accurate there: measured RK4 residual 1e-3..1.5e-2 for seeds 0-3). Above this speed the
@@ -180,15 +181,15 @@ def test_eq17_rows_equal_eqs_10_to_12():
 # --------------------------------------------------------------------------- integration
 
 
-def _long_run(stepper, seed: int) -> float:
-    """Max constraint residual over LONG_RUN_STEPS of `stepper` with random torques."""
+def _long_run(stepper, seed: int, steps: int = LONG_RUN_STEPS) -> float:
+    """Max constraint residual over `steps` of `stepper` with random torques."""
     rng = np.random.default_rng(seed)
     n = LONG_RUN_TRAJECTORIES
     X = np.zeros((n, 8))
     X[:, 4] = rng.uniform(-math.pi, math.pi, n)
     X = model.project_to_constraints(X, P)
     worst = 0.0
-    for _ in range(LONG_RUN_STEPS):
+    for _ in range(steps):
         tau = np.column_stack([rng.uniform(-1, 1, n), rng.uniform(-5, 5, n)])
         fast = np.abs(X[:, 6]) > LONG_RUN_SPEED_CAP
         tau[:, 1] = np.where(fast, -np.sign(X[:, 6]) * np.abs(tau[:, 1]), tau[:, 1])
@@ -204,7 +205,7 @@ def _long_run(stepper, seed: int) -> float:
 @pytest.mark.slow
 def test_rk4_stays_on_constraints_and_euler_drifts():
     rk4 = _long_run(model.rk4_step, seed=1)
-    euler = _long_run(model.euler_step, seed=1)
+    euler = _long_run(model.euler_step, seed=1, steps=EULER_STEPS)  # Euler drifts long before 2000 s
     assert rk4 < RK4_RESIDUAL_MAX, rk4  # measured ~9e-6
     assert euler > EULER_OVER_RK4_MIN * rk4, (euler, rk4)  # measured ~20 (m/s)
 
