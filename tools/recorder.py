@@ -197,13 +197,15 @@ class Recorder:
         kind, log_ns, key, payload = item
         lag_ns = time.time_ns() - log_ns
         if kind == _DATA:
-            with self._intake_lock:
+            stale = lag_ns > self.max_age_ns and key not in self._vital
+            with self._intake_lock:  # shed is also counted by the zenoh callback
                 self._queued -= 1
                 self._queued_bytes -= len(payload)
-            if lag_ns > self.max_age_ns and key not in self._vital:
-                # fallen behind: what waited longer than max_age_s is shed, not written late,
-                # so the backlog drains at the cost of a dict update per message
-                self.shed[L.family_of(key) or "other"] += 1
+                if stale:
+                    # fallen behind: what waited longer than max_age_s is shed, not written
+                    # late, so the backlog drains at the cost of a dict update per message
+                    self.shed[L.family_of(key) or "other"] += 1
+            if stale:
                 return
         self.max_lag_ns = max(self.max_lag_ns, lag_ns)
         if kind == _ALIVE:
