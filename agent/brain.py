@@ -148,8 +148,8 @@ class Brain:
             model._actuator_scalar(float(tp[0]), float(up[0]), u1, rp.tau1_max, dt, rp.rho),
             model._actuator_scalar(float(tp[1]), float(up[1]), u2, rp.tau2_max, dt, rp.rho),
         )
-        act = Actuate(robot=self.robot, k=sense.k, u=(u1, u2))
         radio = Radio(robot=self.robot, k=sense.k, theta=sense.theta, v=sense.v, phi=sense.phi, tau=tau)
+        act = Actuate(robot=self.robot, k=sense.k, u=(u1, u2), radio=(sense.theta, sense.v, sense.phi, tau[0], tau[1]))
         if x_it is None:
             x_it = self.target.x.tolist() if self.target.x is not None else [math.nan] * 4
         if bank_x is None:

@@ -39,7 +39,7 @@ equations as `ekf_update` / `ekf_predict`; only the floating-point rounding diff
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -314,9 +314,11 @@ def _gain(x, P, y, H, R):
     return x + (K @ y[..., None])[..., 0], K, S_inv
 
 
-@dataclass
-class Reception:
-    """One radio packet from teammate j as robot i received it (raw, Eq 43 + payload)."""
+class Reception(NamedTuple):
+    """One radio packet from teammate j as robot i received it (raw, Eq 43 + payload).
+
+    A named tuple: the world builds ~N^2 of them a tick (992 at 32 robots) and msgpack packs a
+    tuple as the array the wire carries, so neither side converts them (issue 15)."""
 
     sender: int
     rss: float  # dB, p0 + alpha ln R + w_p

@@ -6,7 +6,8 @@ Life of an agent:
      world answers, giving up with a clear error after --join-timeout-s;
   3. subscribe to its own sense topic, then declare the liveliness token hunt/<run>/alive/robot/<id>: the world adds the body at
      its next tick and sends sense messages from then on;
-  4. for every sense message: Brain.step, publish actuate, radio and estimate;
+  4. for every sense message: Brain.step, publish actuate (the command and the radio's
+     broadcast: one message a tick to the world) and estimate (for the recorder);
   5. exit 0 when the clock says "done"; exit 1 with a clear message if the world vanishes.
 It never subscribes to truth. Malformed messages are counted and dropped.
 """
@@ -182,7 +183,6 @@ class AgentNode:
         self.brain = Brain(sc, self.robot)
         block = zenoh.CongestionControl.BLOCK  # a lost command would stall or skew the run
         pub_act = session.declare_publisher(P.key_robot(run, self.robot, "actuate"), congestion_control=block)
-        pub_radio = session.declare_publisher(P.key_robot(run, self.robot, "radio"), congestion_control=block)
         pub_est = session.declare_publisher(P.key_robot(run, self.robot, "estimate"), congestion_control=block)
         my_key = P.key_robot(run, self.robot, "sense")
 
@@ -197,7 +197,7 @@ class AgentNode:
                 return
             self.last_k = sense.k
             try:
-                act, radio, est = self.brain.step(sense)
+                act, _, est = self.brain.step(sense)  # act carries the radio's broadcast
             except (ArithmeticError, ValueError) as exc:  # decoded, yet poison for the filters
                 self.rejected += 1
                 self.brain_errors += 1
@@ -208,7 +208,6 @@ class AgentNode:
             now = time.time_ns()
             self.seq += 1
             pub_act.put(P.encode(act, self.seq, now))
-            pub_radio.put(P.encode(radio, self.seq, now))
             pub_est.put(P.encode(est, self.seq, now))
 
         self.step = step

@@ -19,6 +19,8 @@ Floats travel as float64, so a message decodes to exactly the values that were e
 from __future__ import annotations
 
 import dataclasses
+import functools
+import itertools
 import math
 import reprlib
 from dataclasses import dataclass
@@ -117,10 +119,24 @@ class Actuate:
     robot: int
     k: int
     u: tuple[float, float]  # ideal [u1, u2]
+    # what the robot's radio broadcasts this tick, (theta, v, Phi, tau1, tau2) as the Radio
+    # message holds them; None: the radio is silent (no teammate hears the robot this tick).
+    # Carried with the command so that a robot sends the world one message a tick (issue 15).
+    radio: tuple[float, float, float, float, float] | None = None
+
+    def broadcast(self) -> "Radio | None":
+        """The Radio packet the world's medium sends on (None when silent)."""
+        if self.radio is None:
+            return None
+        th, v, phi, t1, t2 = self.radio
+        return Radio(robot=self.robot, k=self.k, theta=th, v=v, phi=phi, tau=(t1, t2))
 
 
 @dataclass(frozen=True)
 class Radio:
+    """A robot's broadcast as the medium takes it (Actuate.radio). In recordings of format
+    <= 2 also its own channel robot/<i>/radio; no process sends it on the wire any more."""
+
     robot: int
     k: int
     theta: float
@@ -247,24 +263,15 @@ def to_wire(msg) -> dict:
 
 _FIELD_NAMES = {cls: tuple(f.name for f in dataclasses.fields(cls)) for cls in MESSAGE_TYPES.values()}
 _SCHEMA_NAMES = {cls: schema_name(cls) for cls in MESSAGE_TYPES.values()}
-_RECEPTION_FIELDS = tuple(f.name for f in dataclasses.fields(Reception))
-
-
-def _wire_value(value):
-    """`_plain` for encode: msgpack packs tuples as arrays itself, so only Reception packets
-    (and containers holding them) are rewritten. The bytes equal packb of `_plain(value)`."""
-    if type(value) is tuple and value and type(value[0]) is Reception:
-        return [[r.sender, r.rss, r.psi, r.theta, r.v, r.phi, r.tau1, r.tau2] for r in value]
-    if isinstance(value, Reception):
-        return _plain(value)
-    return value  # only Sense.receptions holds Reception packets
 
 
 def encode(msg, seq: int = 0, stamp_ns: int = 0) -> bytes:
     cls = type(msg)
     body = {"schema": _SCHEMA_NAMES[cls], "version": SCHEMA_VERSION, "seq": int(seq), "stamp_ns": int(stamp_ns)}
     for name in _FIELD_NAMES[cls]:
-        body[name] = _wire_value(getattr(msg, name))
+        # msgpack packs tuples (Reception packets are named tuples) as arrays itself:
+        # the bytes equal packb of `to_wire(msg)`
+        body[name] = getattr(msg, name)
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -342,6 +349,31 @@ def _str(v, path, choices=None, max_len=256) -> str:
     return v
 
 
+_AS_RECEPTION = functools.partial(tuple.__new__, Reception)
+
+
+def _receptions(v) -> tuple[Reception, ...]:
+    """Sense.receptions. Fast path for a well-formed list (every packet 8 items: an int
+    sender >= 0, then 7 finite floats within +-MAX_ABS, the signal strength within
+    +-MAX_RSS_DB), checked a whole list at a time by C-level builtins instead of per item
+    (at 32 robots 62 packets: 90 -> ~25 us, issue 15); anything else goes item by item
+    through `_reception`, which names the offending item."""
+    if type(v) is list and 0 < len(v) <= MAX_ITEMS and set(map(type, v)) == {list} and set(map(len, v)) == {8}:
+        senders = [r[0] for r in v]
+        if set(map(type, senders)) == {int} and min(senders) >= 0:
+            flat = list(itertools.chain.from_iterable(r[1:] for r in v))
+            if set(map(type, flat)) == {float}:
+                try:
+                    finite = math.isfinite(math.fsum(flat))  # NaN or +-inf anywhere: not finite
+                except (ValueError, OverflowError):  # inf - inf
+                    finite = False
+                rss = flat[0::7]
+                if (finite and -MAX_ABS <= min(flat) and max(flat) <= MAX_ABS
+                        and -MAX_RSS_DB <= min(rss) and max(rss) <= MAX_RSS_DB):
+                    return tuple(map(_AS_RECEPTION, v))
+    return tuple(_reception(r, f"receptions[{i}]") for i, r in enumerate(_list(v, "receptions")))
+
+
 def _reception(v, path) -> Reception:
     if type(v) is list and len(v) == 8 and type(v[0]) is int and v[0] >= 0:  # fast path
         for x in v[1:]:
@@ -390,16 +422,16 @@ def _decode_fields(name: str, d: dict):
             u_prev=_floats(g("u_prev"), "u_prev", 2),
             camera=None if cam is None else _floats(cam, "camera", 2),
             tracer=None if tr is None else _floats(tr, "tracer", 2),
-            receptions=tuple(
-                _reception(r, f"receptions[{i}]") for i, r in enumerate(_list(g("receptions"), "receptions"))
-            ),
+            receptions=_receptions(g("receptions")),
             n_alive=_int(g("n_alive"), "n_alive"),
             proximity=tuple(
                 _floats(p, f"proximity[{i}]", 2) for i, p in enumerate(_list(g("proximity"), "proximity"))
             ),
         )
     if name == "Actuate":
-        return Actuate(robot=_int(g("robot"), "robot"), k=_int(g("k"), "k"), u=_floats(g("u"), "u", 2))
+        radio = g("radio")
+        return Actuate(robot=_int(g("robot"), "robot"), k=_int(g("k"), "k"), u=_floats(g("u"), "u", 2),
+                       radio=None if radio is None else _floats(radio, "radio", 5))
     if name == "Radio":
         return Radio(
             robot=_int(g("robot"), "robot"),

@@ -5,7 +5,7 @@
 
 With the given (robot) credentials it subscribes to `**`, `hunt/**` and the truth, watches
 every liveliness token, queries `hunt/**` and `**`, and publishes bytes no decoder accepts on
-another robot's actuate/radio/sense (only with --other) and on the world's truth, clock and
+another robot's actuate/sense (only with --other) and on the world's truth, clock and
 stats. It also tries to open a session without credentials and with a wrong password. With
 --join-other N it asks the world's join for robot N and for any id (a robot-<i> user may ask
 for <i> only: no reply may come) and for its own id, with bytes no decoder accepts (the world
@@ -67,7 +67,7 @@ def main() -> int:
     subs.append(s.liveliness().declare_subscriber("**", lambda smp: tokens.append(str(smp.key_expr)), history=True))
     targets = [f"{root}/world/truth", f"{root}/world/clock", f"{root}/world/stats"]
     if a.other is not None:
-        targets += [f"{root}/robot/{a.other}/{t}" for t in ("actuate", "radio", "sense")]
+        targets += [f"{root}/robot/{a.other}/{t}" for t in ("actuate", "sense")]
     t_end = time.monotonic() + a.seconds
     puts = 0
     while time.monotonic() < t_end:

@@ -325,7 +325,7 @@ def _envelope(msg) -> dict:
 def template(topic: str, robot: int):
     """A valid message of the type that travels on `topic`, for robot `robot`."""
     if topic == "actuate":
-        return P.Actuate(robot=robot, k=0, u=(0.1, -0.2))
+        return P.Actuate(robot=robot, k=0, u=(0.1, -0.2), radio=(0.1, 0.2, -0.1, 0.1, 0.2))
     if topic == "radio":
         return P.Radio(robot=robot, k=0, theta=0.1, v=0.2, phi=-0.1, tau=(0.1, 0.2))
     if topic == "sense":

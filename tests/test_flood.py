@@ -4,7 +4,7 @@
 A real router, a lockstep world (`--robots 3`), two real agents (robots 0 and 1) and, as
 robot 2, a "gate" robot played by this test's own zenoh session. The gate joins like an
 agent (join query, sense subscriber, liveliness token) and answers each sense message with a
-valid actuate and radio, but only once the test has released that tick. The test floods
+valid actuate (command and radio broadcast), but only once the test has released that tick. The test floods
 garbage in chunks and releases one tick per chunk, so the whole flood lands while the world
 and both agents are ticking, and the run cannot end before the flood is done, however fast
 or slow the machine is. (A realtime run ends on wall time whether the flood is done or not,
@@ -14,7 +14,7 @@ Garbage (tests/runtime_helpers.garbage, seeded): random bytes, msgpack of wrong 
 or missing schema and version, NaN/inf in every float, lists of HUGE_ITEMS, truncated
 encodings, valid messages of another type, impersonation (another robot's id on a robot's
 key), ticks from the far future, valid messages from robots not in the run, payloads larger
-than protocol.MAX_BYTES. Keys: the world's actuate and radio of the live robots 0, 1, 2 and
+than protocol.MAX_BYTES. Keys: the world's actuate of the live robots 0, 1, 2 and
 of the unknown ids 99 and "x"; each agent's sense; the clock (both agents decode it); the
 world's join queryable (session.get with a malformed payload).
 
@@ -28,7 +28,7 @@ their order. The gate's release of tick k is sent after every garbage message of
 before it; the world closes tick k, and sends sense k+1 to the agents, only after receiving
 that release, hence after that garbage. So by the time the world ends (and builds its
 Stats) and the agents see the "done" clock (and build theirs), every garbage message has
-been decoded and counted: world.rejected == garbage on actuate/radio + malformed join
+been decoded and counted: world.rejected == garbage on actuate + malformed join
 requests; agent i.rejected == garbage on its sense key + garbage on the clock. (Measured
 exception: on an overloaded machine zenoh loses a few hundredths of a percent of the flood
 on its way to an agent, so the agents' counts are held to TRANSPORT_LOSS_MAX below exact.)
@@ -64,8 +64,8 @@ DURATION_S = 10.0  # simulated; 201 ticks of 0.05 s
 TICKS = 201  # run.steps + 1 at DURATION_S / dt
 AGENTS = (0, 1)  # real agent processes
 GATE = 2  # robot id played by the test session
-WORLD_IDS = (0, 1, GATE, 99, "x")  # actuate/radio keys flooded: live robots and unknown ids
-PER_WORLD_KEY = 10_000  # payloads per actuate/radio key (10 keys)
+WORLD_IDS = (0, 1, GATE, 99, "x")  # actuate keys flooded: live robots and unknown ids
+PER_WORLD_KEY = 20_000  # payloads per actuate key (5 keys)
 PER_SENSE_KEY = 70_000  # payloads per agent sense key
 ON_CLOCK = 30_000  # payloads on the clock (each agent decodes every one)
 JOIN_QUERIES = 300  # malformed join requests (one round trip each)
@@ -86,14 +86,13 @@ TRANSPORT_LOSS_MAX = 0.002
 
 
 class Gate:
-    """Robot GATE played by the test: a valid actuate and radio for each sense message, sent
+    """Robot GATE played by the test: a valid actuate (with its broadcast) for each sense message, sent
     only for ticks <= released. Every sense it got is kept (its k must run 0..TICKS-1)."""
 
     def __init__(self, session, run: str, rid: int):
         block = zenoh.CongestionControl.BLOCK
         self.rid = rid
         self.pub_act = session.declare_publisher(P.key_robot(run, rid, "actuate"), congestion_control=block)
-        self.pub_radio = session.declare_publisher(P.key_robot(run, rid, "radio"), congestion_control=block)
         self.lock = threading.Lock()
         self.released = -1
         self.pending: dict[int, P.Sense] = {}
@@ -105,8 +104,8 @@ class Gate:
         for s in senses:
             self.seq += 1
             now = time.time_ns()
-            self.pub_act.put(P.encode(P.Actuate(self.rid, s.k, (0.0, 0.0)), self.seq, now))
-            self.pub_radio.put(P.encode(P.Radio(self.rid, s.k, s.theta, s.v, s.phi, s.tau_prev), self.seq, now))
+            self.pub_act.put(P.encode(P.Actuate(self.rid, s.k, (0.0, 0.0), (s.theta, s.v, s.phi, *s.tau_prev)),
+                                      self.seq, now))
 
     def on_sense(self, sample) -> None:
         try:
@@ -171,7 +170,7 @@ def test_agents_and_world_take_100k_malformed_messages(procs, run_name, capsys):
             sent[key] = sent.get(key, 0) + len(payloads)
 
         for rid in WORLD_IDS:
-            for topic in ("actuate", "radio"):
+            for topic in ("actuate",):
                 as_robot = rid if isinstance(rid, int) else 0
                 payloads = garbage(topic, as_robot, rng, PER_WORLD_KEY)
                 if rid in (99, "x"):  # valid messages, but from no robot of the run
@@ -232,7 +231,7 @@ def test_agents_and_world_take_100k_malformed_messages(procs, run_name, capsys):
     no_traceback(router, world, *agents.values())
     wall = time.monotonic() - t_test
 
-    sent_world = sum(n for k, n in sent.items() if k.endswith(("/actuate", "/radio")))
+    sent_world = sum(n for k, n in sent.items() if k.endswith("/actuate"))
     sent_sense = {i: sent[P.key_robot(run, i, "sense")] for i in AGENTS}
     sent_clock = sent[P.key_world(run, "clock")]
     total = sent_world + sum(sent_sense.values()) + sent_clock + join_sent
@@ -243,7 +242,7 @@ def test_agents_and_world_take_100k_malformed_messages(procs, run_name, capsys):
         for key, n in sent.items():
             print(f"[flood]   {key.split('/', 2)[2]}: {n}")
         print(f"[flood]   world/join (queries): {join_sent}, answered 'malformed': {join_errors}")
-        print(f"[flood] world: rejected {w.rejected} (sent {sent_world} actuate/radio + {join_sent} join), "
+        print(f"[flood] world: rejected {w.rejected} (sent {sent_world} actuate + {join_sent} join), "
               f"late {w.late}, ticks {w.ticks}, latency p50/p99 {w.latency_p50_ms:.1f}/{w.latency_p99_ms:.1f} ms")
         for i in AGENTS:
             print(f"[flood] agent {i}: rejected {got[i].rejected} (sent {sent_sense[i]} sense + {sent_clock} clock), "
@@ -256,7 +255,7 @@ def test_agents_and_world_take_100k_malformed_messages(procs, run_name, capsys):
     assert w.ticks == TICKS and all(got[i].ticks == TICKS for i in AGENTS), (w, got)
     assert w.late == 0 and w.rejected_commands == 0, w  # DEADLINE_S is never reached
     assert w.rejected == sent_world + join_sent, (
-        f"world rejected {w.rejected} != {sent_world} actuate/radio + {join_sent} join garbage")
+        f"world rejected {w.rejected} != {sent_world} actuate + {join_sent} join garbage")
     for i in AGENTS:
         flood = sent_sense[i] + sent_clock
         assert flood * (1 - TRANSPORT_LOSS_MAX) <= got[i].rejected <= flood, (

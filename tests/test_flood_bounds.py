@@ -6,10 +6,10 @@ credentials (or none). A flooder session of this test sends malformed payloads (
 bytes, truncated and mistyped msgpack, NaN fields, wrong versions: runtime_helpers.garbage)
 with, one time in eight, a msgpack list of 100 000 integers (~300 KB):
 
-* access control off: from an anonymous session, on robot/{1,2,3,4}/{sense,radio,actuate}
+* access control off: from an anonymous session, on robot/{1,2,3,4}/{sense,actuate}
   and world/clock, as in the issue (robot 4 is not in the run);
 * access control on: with robot 1's own credentials, on robot 1's own keys
-  (robot/1/{actuate,radio,estimate,stats}, log/agent-1): a compromised robot.
+  (robot/1/{actuate,estimate,stats}, log/agent-1): a compromised robot.
 
 The flood: at the issue's rate (BASE_HZ = 1 500/s) from t = 20 s to t = 60 s, then at 10x
 that rate for the first 20 s of the evaluation window [60, 110] s (simulated seconds).
@@ -62,7 +62,7 @@ MIN_RATE_SHARE = 0.5  # each phase must reach at least this share of its target 
 RUN_TIMEOUT_S = 240.0  # s wall, the flooded run
 EXIT_TIMEOUT_S = 30.0
 REPORT_TIMEOUT_S = 60.0
-GARBAGE_TOPICS = ("sense", "actuate", "radio", "clock")
+GARBAGE_TOPICS = ("sense", "actuate", "clock")
 
 
 class Flooder:
@@ -74,9 +74,9 @@ class Flooder:
         from tests.runtime_helpers import garbage
 
         self.keys = [k for k, _, _ in keys]
-        # estimate, stats and log keys get the garbage of a radio message (the shapes the
+        # estimate, stats and log keys get the garbage of an actuate message (the shapes the
         # helpers know): it fails their decoders all the same
-        self.pools = {k: garbage(topic if topic in GARBAGE_TOPICS else "radio", rid, rng, POOL)[:POOL]
+        self.pools = {k: garbage(topic if topic in GARBAGE_TOPICS else "actuate", rid, rng, POOL)[:POOL]
                       for k, topic, rid in keys}
         self.big = msgpack.packb(list(range(BIG_ITEMS)))
         self.pubs = {k: session.declare_publisher(k) for k in self.keys}
@@ -131,9 +131,9 @@ class Flooder:
 
 def _flood_keys(run: str, acl: bool) -> list[tuple[str, str, int]]:
     if acl:  # robot 1's own keys, as robot-1 may publish them (tools/acl.py)
-        return ([(P.key_robot(run, 1, t), t, 1) for t in ("actuate", "radio", "estimate", "stats")]
+        return ([(P.key_robot(run, 1, t), t, 1) for t in ("actuate", "estimate", "stats")]
                 + [(P.key_log(run, "agent-1"), "log", 1)])
-    keys = [(P.key_robot(run, rid, t), t, min(rid, 3)) for rid in (1, 2, 3, 4) for t in ("sense", "radio", "actuate")]
+    keys = [(P.key_robot(run, rid, t), t, min(rid, 3)) for rid in (1, 2, 3, 4) for t in ("sense", "actuate")]
     return keys + [(P.key_world(run, "clock"), "clock", 0)]
 
 
@@ -247,13 +247,13 @@ def test_the_router_counts_exactly_what_its_bounds_cut(procs, run_name):
         time.sleep(0.5)  # the subscription reaches the router
         block = zenoh.CongestionControl.BLOCK
         act = pub_s.declare_publisher(P.key_robot(run, 2, "actuate"), congestion_control=block)
-        radio = pub_s.declare_publisher(P.key_robot(run, 3, "radio"), congestion_control=block)
+        act3 = pub_s.declare_publisher(P.key_robot(run, 3, "actuate"), congestion_control=block)
         sense = pub_s.declare_publisher(P.key_robot(run, 3, "sense"), congestion_control=block)
         est = pub_s.declare_publisher(P.key_robot(run, 2, "estimate"), congestion_control=block)
         limit = L.size_limits()["estimate"]
-        for _ in range(BURST):  # rate: actuate and radio, far above SMALL_HZ; sense has no rate bound
+        for _ in range(BURST):  # rate: two actuate keys, far above SMALL_HZ; sense has no rate bound
             act.put(b"a")
-            radio.put(b"r")
+            act3.put(b"r")
             sense.put(b"s")
         for _ in range(OVERSIZE):  # size: estimates over their bound (no rate bound on estimate)
             est.put(b"e" * (limit + 1))
@@ -273,7 +273,7 @@ def test_the_router_counts_exactly_what_its_bounds_cut(procs, run_name):
     size_cut, rate_cut = parse(m.group(2)), parse(m.group(3))
     assert size_cut == {"estimate": OVERSIZE}
     assert got.get("estimate") == 1 and got.get("sense") == BURST and "sense" not in rate_cut
-    for fam in ("actuate", "radio"):
-        assert 1 <= got.get(fam, 0) < BURST / 2, got  # the bound cut most of the burst
-        assert rate_cut.get(fam, 0) == BURST - got[fam], (fam, rate_cut, got)
+    assert 2 <= got.get("actuate", 0) < BURST, got  # the bound cut most of both bursts
+    assert rate_cut.get("actuate", 0) == 2 * BURST - got["actuate"], (rate_cut, got)
+    assert set(rate_cut) == {"actuate"}, rate_cut
     assert int(m.group(1)) == OVERSIZE + sum(rate_cut.values())

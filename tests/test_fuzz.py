@@ -1,7 +1,7 @@
 """Fuzz every decoder: only the boundary error ever escapes (issue 6, STYLE.md 8, 9).
 
 Entry points: `protocol.decode` with every `expect` the nodes pass (the world: JoinRequest,
-Actuate, Radio; an agent: JoinReply, Sense, Clock; the launcher: Truth, Estimate, Stats,
+Actuate; an agent: JoinReply, Sense, Clock; the launcher: Truth, Estimate, Stats,
 Clock; the recorder: none) and without one; `mcap_io.message_from_json` (what `hunt report`
 decodes from a recording's raw channels); `scenario.scenario_from_dict` on the scenario a
 JoinReply carries (what an agent builds its Brain from; its boundary error is
@@ -69,6 +69,7 @@ VALID = [
     P.Sense(robot=0, k=0, t_s=0.0, theta=0.0, v=0.0, phi=0.0, tau_prev=(0.0, 0.0), u_prev=(0.0, 0.0),
             camera=None, tracer=None, receptions=(), n_alive=1),
     P.Actuate(robot=3, k=12, u=(0.5, -4.0)),
+    P.Actuate(robot=3, k=12, u=(0.5, -4.0), radio=(1.0, 0.4, 0.1, 0.2, 1.0)),
     P.Radio(robot=2, k=12, theta=1.0, v=0.4, phi=0.1, tau=(0.2, 1.0)),
     P.Estimate(robot=1, k=3, teammates=(0, 2), rel_pos=((1.0, 2.0), (math.nan, math.nan)),
                target=(1.0, 0.0, 2.0, 0.0), force=(math.nan, 0.1)),

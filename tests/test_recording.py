@@ -170,6 +170,7 @@ def examples() -> list:
         P.Sense(robot=2, k=0, t_s=0.0, theta=0.0, v=0.0, phi=0.0, tau_prev=(0.0, 0.0), u_prev=(0.0, 0.0),
                 camera=None, tracer=None, receptions=(), n_alive=1),
         P.Actuate(robot=1, k=9, u=(1e-300, -5.0)),
+        P.Actuate(robot=2, k=9, u=(0.5, -1.0), radio=(math.pi, 0.1, 0.5, 0.1, 1 / 3)),
         P.Radio(robot=3, k=2, theta=math.pi, v=0.1, phi=0.5, tau=(0.1, 1 / 3)),
         P.Estimate(robot=1, k=5, teammates=(0, 2), rel_pos=((1.0, 2.0), (NAN, NAN)), target=(NAN,) * 4,
                    force=(NAN, 0.5)),
@@ -566,7 +567,7 @@ def test_every_message_decodes_and_every_tick_has_a_scene_with_every_robot(recor
             scene_by_stamp[m.publish_time].append(body)
     print(f"\n[recorded run] {dict(counts)}")
     assert set(counts) >= {"foxglove.SceneUpdate", "foxglove.FrameTransforms", "foxglove.Log", "hunt.Truth",
-                           "hunt.Sense", "hunt.Actuate", "hunt.Radio", "hunt.Estimate", "hunt.Clock", "hunt.Stats",
+                           "hunt.Sense", "hunt.Actuate", "hunt.Estimate", "hunt.Clock", "hunt.Stats",
                            "hunt.LogLine"}
     assert len(truth_by_stamp) == 401
     for stamp, robots in truth_by_stamp.items():
@@ -799,7 +800,7 @@ def test_joins_and_leaves_while_recording_appear_in_the_file_and_the_report(proc
     t0 = min(first.values())
     newcomer = P.key_robot(run_name, 4, "sense")
     assert newcomer in first and first[newcomer] > t0 + int(1e9), "robot 4's channel should appear mid-recording"
-    for topic in ("sense", "actuate", "radio", "estimate"):
+    for topic in ("sense", "actuate", "estimate"):  # actuate carries the radio broadcast
         assert P.key_robot(run_name, 4, topic) in {c.topic for c in summary.channels.values()}
     dels = [d.id for s, c, m in msgs if c.topic == F.TOPIC_SCENE for d in fox(F.TOPIC_SCENE, m.data).deletions]
     assert dels == ["robot/1"], dels

@@ -80,7 +80,7 @@ UP_EXIT_MAX_S = 10.0  # s wall, `hunt up` must end within this after a signal / 
 # multiprocessing's resource tracker (tools/agent_server.py), and the 4 agents
 ROLES_OF_UP = {"router": 1, "record": 1, "world": 1, "agent-server": 1, "resource-tracker": 1, "agent": 4}
 GARBAGE_SEED = 20240601  # rng of the garbage payloads
-GARBAGE_PER_WORLD_KEY = 150  # payloads per actuate/radio key
+GARBAGE_PER_WORLD_KEY = 300  # payloads per actuate key
 GARBAGE_PER_SENSE_KEY = 400  # payloads per agent sense key
 GARBAGE_CLOCK = 300  # payloads on the clock
 LOCKSTEP_CASES = [(3, 30.0), (2, None)]  # (seed, duration s); None: the scenario's 120 s
@@ -330,7 +330,7 @@ def test_garbage_is_counted_and_dropped_and_the_run_stays_bit_for_bit(procs, end
 
     sent_world = 0
     for rid in (0, 1, 2, 3, 99, "x"):
-        for topic in ("actuate", "radio"):
+        for topic in ("actuate",):
             as_robot = rid if isinstance(rid, int) else 0
             payloads = garbage(topic, as_robot, rng, GARBAGE_PER_WORLD_KEY)
             if rid in (99, "x"):  # valid messages, but from no robot of the run
@@ -375,7 +375,7 @@ def test_garbage_is_counted_and_dropped_and_the_run_stays_bit_for_bit(procs, end
           f"{sent_clock}; world stats {w}; agents rejected {got}")
     # malformed join requests count as rejected too (world/node.py WorldNode._on_join)
     assert w.rejected == sent_world + sent_join, (
-        f"world rejected {w.rejected} != {sent_world} actuate/radio + {sent_join} join garbage")
+        f"world rejected {w.rejected} != {sent_world} actuate + {sent_join} join garbage")
     assert w.late == 0 and w.rejected_commands == 0, w
     want = {i: sent_sense[i] + sent_clock for i in sent_sense} | {3: 0}
     assert got == want, "agent rejected = garbage on its sense key + garbage on the clock"

@@ -271,17 +271,17 @@ def test_a_robot_cannot_publish_for_another_robot_or_the_world(sessions, run_nam
     attacker = sessions("robot-1")
     inbox = Inbox()
     world.declare_subscriber(k(run_name, "robot/*/actuate"), inbox.cb("world"))
-    world.declare_subscriber(k(run_name, "robot/*/radio"), inbox.cb("world"))
     world.liveliness().declare_subscriber(k(run_name, "alive/robot/*"), inbox.cb("world-tokens"), history=True)
     recorder.declare_subscriber(k(run_name, "**"), inbox.cb("recorder"))
     launcher.declare_subscriber(k(run_name, "world/truth"), inbox.cb("launcher"))
     sessions("robot-2").declare_subscriber(k(run_name, "robot/2/sense"), inbox.cb("robot-2"))
     sessions("robot-2").declare_subscriber(k(run_name, "world/clock"), inbox.cb("robot-2"))
     time.sleep(MATCH_S)
-    forbidden = ["robot/2/actuate", "robot/2/radio", "robot/2/estimate", "robot/2/stats", "robot/0/actuate",
+    # robot/<i>/radio: retired, the broadcast travels in the actuate message (issue 15)
+    forbidden = ["robot/2/actuate", "robot/1/radio", "robot/2/radio", "robot/2/estimate", "robot/2/stats", "robot/0/actuate",
                  "robot/1/sense", "robot/2/sense", "world/clock", "world/truth", "world/stats", "world/join/1",
                  "log/world", "log/agent-2", "alive/robot/1", "recorder/alive"]
-    own = ["robot/1/actuate", "robot/1/radio", "robot/1/estimate", "robot/1/stats", "log/agent-1"]
+    own = ["robot/1/actuate", "robot/1/estimate", "robot/1/stats", "log/agent-1"]
     pubs = {t: attacker.declare_publisher(k(run_name, t), congestion_control=BLOCK) for t in forbidden + own}
     for _ in range(10):
         for t, pub in pubs.items():
@@ -295,8 +295,7 @@ def test_a_robot_cannot_publish_for_another_robot_or_the_world(sessions, run_nam
     for t in own:
         assert inbox.count("recorder", k(run_name, t)) == 20, t
     assert inbox.count("world", k(run_name, "robot/1/actuate")) == 20
-    assert inbox.count("world", k(run_name, "robot/1/radio")) == 20
-    assert inbox.keys("world") == {k(run_name, "robot/1/actuate"), k(run_name, "robot/1/radio")}
+    assert inbox.keys("world") == {k(run_name, "robot/1/actuate")}
     assert inbox.keys("recorder") == {k(run_name, t) for t in own}, inbox.keys("recorder")
     assert inbox.keys("world-tokens") == {k(run_name, "alive/robot/1")}
     assert inbox.keys("launcher") == set() and inbox.keys("robot-2") == set()

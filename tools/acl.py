@@ -5,12 +5,12 @@ line) and applies a default-deny ACL built here from the user names alone:
 
     user        may publish (put)                         may subscribe to / receive
     ----------  ----------------------------------------  ---------------------------------
-    robot-<i>   robot/<i>/{radio,actuate,estimate,stats}  robot/<i>/sense, world/clock,
+    robot-<i>   robot/<i>/{actuate,estimate,stats}        robot/<i>/sense, world/clock,
                 log/agent-<i>, log/agent                  liveliness of world/alive;
                 liveliness token alive/robot/<i>          replies of world/join/<i> (query)
     robot       as robot-<i> for every id, and world/join/any (role-level: the robots of
                 one scaled compose service share it, so they can impersonate each other)
-    world       world/**, robot/*/sense, log/world;       robot/*/{actuate,radio}, the
+    world       world/**, robot/*/sense, log/world;       robot/*/actuate, the
                 the join queryable world/join/*, replies  liveliness of alive/robot/* and
                 liveliness token world/alive              recorder/alive
     recorder    nothing but its token recorder/alive      every key and token of the run
@@ -49,7 +49,7 @@ ROUTER_CERT_CN = "hunt-router"
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "reply", "declare_queryable",
                 "liveliness_token", "liveliness_query", "declare_liveliness_subscriber")
 _ROBOT_USER = re.compile(r"robot-(0|[1-9][0-9]{0,6})")
-ROBOT_TOPICS_OUT = ("radio", "actuate", "estimate", "stats")
+ROBOT_TOPICS_OUT = ("actuate", "estimate", "stats")  # actuate carries the radio broadcast
 
 BOTH = ("ingress", "egress")
 IN, OUT = ("ingress",), ("egress",)
@@ -128,7 +128,7 @@ def _robot_rules(p: str, rid: str, who: str) -> list[dict]:
 
 
 def _world_rules(p: str) -> list[dict]:
-    robot_in = [f"{p}/robot/*/actuate", f"{p}/robot/*/radio"]
+    robot_in = [f"{p}/robot/*/actuate"]
     watch = [f"{p}/alive/robot/*", f"{p}/recorder/alive"]
     return [
         _rule("world-put", IN, ("put",), [f"{p}/world/**", f"{p}/robot/*/sense", f"{p}/log/world"]),

@@ -460,8 +460,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "legitimate message in a run of N robots, times 2 (default: 256; "
                         "docs/RELIABILITY.md lists the bytes per key family)")
     router.add_argument("--max-rate", type=float, default=None, metavar="HZ",
-                        help="rate bound: two messages of one session on a robot's actuate or "
-                        "radio key at least 1/HZ apart, what comes sooner is cut (default: 20000, "
+                        help="rate bound: two messages of one session on a robot's actuate "
+                        "key at least 1/HZ apart, what comes sooner is cut (default: 20000, "
                         "far above the one a tick a robot sends)")
     router.add_argument("--no-limits", action="store_true",
                         help="no size or rate bounds (default: bounds on, what they cut is counted "

@@ -240,6 +240,10 @@ class Spool:
         self.file.close()
 
 
+ESTIMATE_FIFO = 1 << 16  # estimates the launcher's channel holds between two drains
+ESTIMATE_DRAIN_S = 0.02  # s between two drains of an empty estimate channel
+
+
 class Collector:
     """Truth, estimates and actuate commands of one run. The callbacks only keep the raw
     payloads, spooled to a temporary file (the launcher shares the CPU with the run it
@@ -269,6 +273,45 @@ class Collector:
 
     def on_estimate(self, sample) -> None:
         self.raw_estimates.append(sample.payload.to_bytes())
+
+    def subscribe_estimates(self, session, key: str):
+        """The estimates (N a tick) into a FIFO channel that one thread drains every
+        ESTIMATE_DRAIN_S, instead of a callback that wakes a Python thread for each (issue 15).
+        A full channel holds zenoh's delivery back (nothing lost). Returns the subscriber;
+        stop_estimates() drains what is left."""
+        import zenoh
+
+        self._est_sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(ESTIMATE_FIFO))
+        self._est_stop = threading.Event()
+        self._est_thread = threading.Thread(target=self._drain_loop, name="estimates", daemon=True)
+        self._est_thread.start()
+        return self._est_sub
+
+    def _drain_estimates(self) -> int:
+        n = 0
+        while True:
+            try:
+                sample = self._est_sub.try_recv()
+            except Exception:  # undeclared
+                return n
+            if sample is None:
+                return n
+            self.on_estimate(sample)
+            n += 1
+
+    def _drain_loop(self) -> None:
+        while not self._est_stop.is_set():
+            if not self._drain_estimates():
+                self._est_stop.wait(ESTIMATE_DRAIN_S)
+
+    def stop_estimates(self) -> None:
+        if getattr(self, "_est_thread", None) is None:
+            return
+        self._est_stop.set()
+        self._est_thread.join(timeout=5.0)
+        self._drain_estimates()
+        self._est_sub.undeclare()
+        self._est_thread = None
 
     def close(self) -> None:
         """Free the spool files (decoded() keeps answering from its last result)."""
@@ -665,10 +708,10 @@ def up(args, sc: Scenario, status=None) -> tuple[int, RunLog | None, dict]:
                                credentials=None if auth is None else auth.credentials("launcher"))
         subs = [
             session.declare_subscriber(P.key_world(run, "truth"), collector.on_truth),
-            session.declare_subscriber(P.key_robot(run, "*", "estimate"), collector.on_estimate),
             session.declare_subscriber(P.key_world(run, "clock"), collector.on_clock),
             session.declare_subscriber(P.key_world(run, "stats"), collector.on_stats),
         ]
+        collector.subscribe_estimates(session, P.key_robot(run, "*", "estimate"))
         if status is not None:
             subs.append(session.declare_subscriber(P.key_world(run, "progress"), collector.on_progress))
         server.start()  # imports and the kernels, once for every agent, while the recorder starts
@@ -742,6 +785,7 @@ def up(args, sc: Scenario, status=None) -> tuple[int, RunLog | None, dict]:
                     except subprocess.TimeoutExpired:
                         pass
         end_recorder(recorder, world_ok)
+        collector.stop_estimates()
         for s in subs:
             s.undeclare()
         failed = [f for f in children.failed() if f[0] not in ("router", "world")]
@@ -788,6 +832,7 @@ def up(args, sc: Scenario, status=None) -> tuple[int, RunLog | None, dict]:
             signal.signal(s, signal.SIG_IGN)
         children.end_all(grace_s=1.5, first=[p for n, p in children.procs if n != "recorder"])
         end_recorder(recorder, run_ok=False)
+        collector.stop_estimates()
         log = held(collector.build(sc, args.clock)) if len(collector.raw_truth) else None
         collector.close()
         wall = time.monotonic() - t_launch

@@ -8,7 +8,7 @@ float64, every id the largest allowed), times SIZE_MARGIN, plus SIZE_SLACK_B; a 
 other key under hunt/** gets the largest put bound, a query or reply the join reply's. What
 zenoh measures is payload + attachment: the bytes protocol.decode sees.
 
-Rates. The keys robots publish once a tick, robot/<i>/{actuate,radio} for i < max_robots,
+Rates. The key robots publish once a tick to the world, robot/<i>/actuate for i < max_robots,
 get a minimum interval of 1 / max_hz between two messages of one session on one key
 (zenoh's downsampling on the router's ingress: per session, so a flooder on a key cannot use
 up the budget of the key's legitimate publisher; no burst allowance). A robot sends one of
@@ -20,7 +20,9 @@ a lockstep tick with no robot takes microseconds), and the ACL keeps them the wo
 
 Counting. The size filters act on the router's egress (towards each session), so the
 router's own subscribers still see every put and `CutMonitor` applies the same bound to count
-what was cut, exactly; the rate filter acts on ingress (it must be per session), and
+what was cut, exactly (its subscribers fill ring buffers that one thread drains every
+DRAIN_S: no thread wakes per message, issue 15; a flood that overruns MONITOR_RING samples
+within one drain, > 3 million messages a second, would be undercounted); the rate filter acts on ingress (it must be per session), and
 `RateCutTap` counts zenoh's own trace line for each message it drops. Both per run and key
 family: printed by the router every REPORT_S while anything is cut and at its exit, and
 published as a warning LogLine on hunt/<run>/log/router, which the recorder writes into the
@@ -43,16 +45,17 @@ from agent import protocol as P
 from agent.estimate import Reception
 
 MAX_ROBOTS = 256  # robots a run may have for the default size bounds (`hunt router --max-robots`)
-DEFAULT_MAX_HZ = 20_000.0  # per robot key and session: 50 us between two actuates (or radios)
+DEFAULT_MAX_HZ = 20_000.0  # per robot key and session: 50 us between two actuates
 SIZE_MARGIN = 2.0  # bound = margin x largest legitimate message + slack
 SIZE_SLACK_B = 1024
 REPORT_S = 10.0  # s wall between two reports of the monitor (only when something was cut)
+MONITOR_RING = 1 << 16  # samples the monitor's subscribers hold between two drains
+DRAIN_S = 0.02  # s between two drains of the monitor's subscribers when they were empty
 
 # (family, key under hunt/<run>/, zenoh message kinds the size bound applies to)
 FAMILIES = (
     ("sense", "robot/*/sense", ("put", "delete")),
     ("actuate", "robot/*/actuate", ("put", "delete")),
-    ("radio", "robot/*/radio", ("put", "delete")),
     ("estimate", "robot/*/estimate", ("put", "delete")),
     ("stats", "robot/*/stats", ("put", "delete")),
     ("clock", "world/clock", ("put", "delete")),
@@ -62,7 +65,7 @@ FAMILIES = (
     ("join", "world/join/*", ("query",)),
     ("join-reply", "world/join/*", ("reply",)),
 )
-RATE_TOPICS = ("actuate", "radio")  # robot/<i>/<topic>: one a tick from its robot
+RATE_TOPICS = ("actuate",)  # robot/<i>/<topic>: one a tick from its robot
 MONITORED = ("hunt/*/robot/**", "hunt/*/log/**", "hunt/*/world/clock", "hunt/*/world/stats")
 JOIN_REPLY_B = 1 << 20  # a join reply carries the scenario (initial poses, schedule): 1 MiB
 _F = -1.2345678901234567e8  # a float64 that msgpack cannot shorten
@@ -80,8 +83,7 @@ def worst_case_sizes(max_robots: int) -> dict[str, int]:
         # a proximity return per other body (robots and the target), a contact per robot
         "sense": P.Sense(_ID, _K, _F, _F, _F, _F, (_F, _F), (_F, _F), (_F, _F), (_F, _F), (rec,) * (n - 1), _ID,
                          proximity=((_F, _F),) * n),
-        "actuate": P.Actuate(_ID, _K, (_F, _F)),
-        "radio": P.Radio(_ID, _K, _F, _F, _F, (_F, _F)),
+        "actuate": P.Actuate(_ID, _K, (_F, _F), radio=(_F,) * 5),
         "estimate": P.Estimate(_ID, _K, ids[:-1], ((_F, _F),) * (n - 1), (_F,) * 4, (_F, _F)),
         "stats": P.Stats(_K, _K, _K, _F, _F, _F, _K),
         "clock": P.Clock(_K, _F, "running", ids),
@@ -139,7 +141,7 @@ def family_of(key: str) -> str | None:
         return None
     a, b = parts[2], parts[3]
     if a == "robot" and len(parts) == 5:
-        return parts[4] if parts[4] in ("sense", "actuate", "radio", "estimate", "stats") else None
+        return parts[4] if parts[4] in ("sense", "actuate", "estimate", "stats") else None
     if a == "world" and len(parts) == 4:
         return "world-stats" if b == "stats" else (b if b in ("clock", "truth") else None)
     if a == "log" and len(parts) == 4:
@@ -175,9 +177,28 @@ class CutMonitor:
         # every put key of the protocol but the truth: a truth publisher's matching status says
         # whether anyone reads it (tests/test_runtime.py checks no robot does); the size bound on
         # truth still holds, only its cuts go uncounted (with the ACL only the world sends truth)
-        self.subs = [session.declare_subscriber(key, self._on_sample) for key in MONITORED]
-        self.thread = threading.Thread(target=self._report_loop, name="cut-monitor", daemon=True)
+        import zenoh
+
+        # ring buffers, drained by one thread (_loop): a callback per put would wake a Python
+        # thread for each of the run's 4N + 1 messages a tick (at 32 robots 15 % of the
+        # lockstep tick rate, issue 15)
+        self.subs = [session.declare_subscriber(key, zenoh.handlers.RingChannel(MONITOR_RING)) for key in MONITORED]
+        self.thread = threading.Thread(target=self._loop, name="cut-monitor", daemon=True)
         self.thread.start()
+
+    def _drain(self) -> int:
+        n = 0
+        for sub in self.subs:
+            while True:
+                try:
+                    sample = sub.try_recv()
+                except Exception:  # undeclared while closing
+                    break
+                if sample is None:
+                    break
+                self._on_sample(sample)
+                n += 1
+        return n
 
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
@@ -230,14 +251,20 @@ class CutMonitor:
             except Exception:  # the session is closing: the line above said it
                 pass
 
-    def _report_loop(self) -> None:
-        while not self.stop.wait(self.report_s):
-            self.report()
+    def _loop(self) -> None:
+        next_report = time.monotonic() + self.report_s
+        while not self.stop.is_set():
+            if not self._drain():
+                self.stop.wait(DRAIN_S)
+            if time.monotonic() >= next_report:
+                next_report = time.monotonic() + self.report_s
+                self.report()
 
     def close(self) -> None:
         self.stop.set()
         if self.thread is not None:
             self.thread.join(timeout=1.0)
+        self._drain()
         for sub in self.subs:
             try:
                 sub.undeclare()

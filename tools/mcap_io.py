@@ -115,9 +115,8 @@ def to_json(value: Any) -> bytes:
 
 
 def message_json(msg) -> bytes:
-    """The JSON of a protocol message on its raw channel: `to_wire(msg)`, NaN -> null (tuples
-    go to to_json as they are: both JSON writers make arrays of them)."""
-    return to_json({name: P._wire_value(getattr(msg, name)) for name in P._FIELD_NAMES[type(msg)]})
+    """The JSON of a protocol message on its raw channel: `to_wire(msg)`, NaN -> null."""
+    return to_json(P.to_wire(msg))
 
 
 def _nan_fields(type_name: str) -> set[str]:
@@ -183,7 +182,7 @@ def _type_schema(tp, nan_ok: bool) -> dict:
             return {"type": "array", "items": items[0], "minItems": len(items), "maxItems": len(items)}
         return {"type": "array", "prefixItems": items, "items": False, "minItems": len(items)}
     if tp is Reception:
-        names = [f.name for f in dataclasses.fields(Reception)]
+        names = list(Reception._fields)
         return {
             "type": "array",
             "description": "a radio reception as [" + ", ".join(names) + "]",

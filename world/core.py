@@ -16,6 +16,7 @@ sensor noise stream of no robot.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -218,31 +219,67 @@ class World:
 
     def radio(self, radios: list[Radio]) -> None:
         """The medium: each broadcast of tick k reaches every other live robot, measured on
-        the geometry of t_k, delivered with sense_{k+1}."""
+        the geometry of t_k, delivered with sense_{k+1}.
+
+        sensors.reception for every (receiver, sender) pair, in numpy over all pairs at once
+        (992 pairs a tick at 32 robots; issue 15): receiver i draws its 7 normals per packet
+        from its own generator, in sender order, as sensors.reception would one by one."""
         s = self.sc.sensors
         by_sender = sorted((r for r in radios if r.robot in self.robots), key=lambda r: r.robot)
-        xy = {i: (X[0], X[2]) for i, X in ((i, X.tolist()) for i, X in self.robots.items())}
-        nw = sensors.RECEPTION_NORMALS
-        packets = [(r.robot, (r.theta, r.v, r.phi, r.tau[0], r.tau[1])) for r in by_sender]
+        if not by_sender:
+            return
+        senders = [r.robot for r in by_sender]
+        m = len(senders)
+        at = {j: n for n, j in enumerate(senders)}
+        ids = self.ids()
+        xy = {i: (X[0], X[2]) for i, X in ((i, self.robots[i].tolist()) for i in ids)}
         f = self.sc.radio
         cuts = [(set(a), set(b)) for t0, t1, a, b in f.partitions if t0 <= self.t < t1]
         faulty = f.loss > 0.0 or f.max_range_m is not None or bool(cuts)
-        for i in self.ids():
-            heard = [p for p in packets if p[0] != i]
-            if not heard:
+        nw = sensors.RECEPTION_NORMALS
+        everyone = np.arange(m)
+        others = everyone[:-1]
+        receivers, heard, draws = [], [], []
+        for i in ids:
+            n = at.get(i)
+            idx = everyone if n is None else others + (others >= n)  # every sender but i
+            if not len(idx):
                 continue
-            # sensors.reception per packet, in sender order; the normals drawn in one call
-            w = self.rng_sensors[i].standard_normal(nw * len(heard)).tolist()
+            receivers.append(i)
+            heard.append(idx)
+            draws.append(self.rng_sensors[i].standard_normal((len(idx), nw)))
+        if not receivers:
+            return
+        counts = [len(h) for h in heard]
+        S = np.concatenate(heard)
+        W = np.concatenate(draws)
+        rxy = np.repeat(np.array([xy[i] for i in receivers]), counts, axis=0)
+        sxy = np.array([xy[j] for j in senders])[S]
+        pay = np.array([(r.theta, r.v, r.phi, r.tau[0], r.tau[1]) for r in by_sender])[S]
+        dx, dy = sxy[:, 0] - rxy[:, 0], sxy[:, 1] - rxy[:, 1]
+        out = np.empty((len(S), nw))
+        # Eq 43: p0 + alpha ln R + w_p (R >= 1e-12: two bodies cannot share a centre, and a
+        # log of 0 would be -inf on the wire); bearing; Eqs 53, 68: the noisy payload
+        out[:, 0] = s.p0 + s.alpha * np.log(np.maximum(np.hypot(dx, dy), 1e-12)) + s.sigma_p * W[:, 0]
+        out[:, 1] = np.arctan2(dy, dx) + s.sigma_psi * W[:, 1]
+        sig = np.array([s.sigma_theta, s.sigma_v, s.sigma_phi, s.sigma_tau, s.sigma_tau])
+        out[:, 2:] = pay + sig * W[:, 2:]
+        names = [senders[n] for n in S.tolist()]
+        # (sender, 7 floats) tuples made by zip, typed by tuple.__new__: no Python per packet
+        packets = list(map(functools.partial(tuple.__new__, Reception), zip(names, *out.T.tolist())))
+        pos = 0
+        for i, c in zip(receivers, counts):
             if f.delay_ticks:
                 pending = self.in_flight.setdefault(self.k + 1 + f.delay_ticks, {}).setdefault(i, [])
             else:
                 pending = self.pending[i]
-            rx_xy = xy[i]
-            keep = self._survivors(i, [p[0] for p in heard], xy, cuts) if faulty else None
-            for n, (j, payload) in enumerate(heard):
-                if keep is None or keep[n]:
-                    pending.append(sensors._reception(rx_xy, xy[j], j, payload, w[n * nw : (n + 1) * nw], s))
-            self.radio_delivered += len(heard) if keep is None else sum(keep)
+            mine = packets[pos:pos + c]
+            if faulty:
+                keep = self._survivors(i, names[pos:pos + c], xy, cuts)
+                mine = [p for p, kept in zip(mine, keep) if kept]
+            pending.extend(mine)
+            self.radio_delivered += len(mine)
+            pos += c
 
     def _survivors(self, i: int, senders: list[int], xy: dict, cuts: list) -> list[bool]:
         """Per packet to receiver i (senders in order): True if the radio faults let it through.

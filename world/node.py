@@ -5,7 +5,7 @@ It owns the clock, membership and truth:
     id in use, replies with the scenario; the body is added at the first tick after the
     robot's liveliness token hunt/<run>/alive/robot/<id> appears;
   * a token that vanishes (process exited or killed) removes the body at the next tick;
-  * lockstep clock: publish sense_k, wait for actuate_k and radio_k of every live robot or
+  * lockstep clock: publish sense_k, wait for actuate_k (command and radio broadcast) of every live robot or
     the wall-clock deadline; a robot that misses `max_misses` deadlines in a row is dropped;
   * realtime clock: tick every dt / rate wall seconds; a command that is not there when the
     tick ends is held (zero-order hold) and counted late;
@@ -161,7 +161,7 @@ class WorldNode:
         self._pending_gone: dict[int, tuple[float, int]] = {}  # realtime: rid -> (when, gen)
         self._session = None
         self.late = 0  # robot-ticks whose command was not there when the tick closed
-        self.stale = 0  # actuate/radio messages that arrived after their tick closed
+        self.stale = 0  # actuate messages that arrived after their tick closed
         self.misses: dict[int, int] = {}
         self.events: list[tuple[float, int, str]] = []
         self.to_drop: set[int] = set()
@@ -169,7 +169,7 @@ class WorldNode:
         self.seq = 0
         self.scenario_dict = scenario_to_dict(sc)
         self._sched = sorted(sc.schedule.events, key=lambda e: e[0])  # as tools.sim orders them
-        # the tick being collected, filled by the actuate/radio callbacks (see _on_robot_msg)
+        # the tick being collected, filled by the actuate callback (see _on_actuate)
         self._tick_lock = threading.Lock()
         self._tick_k = -1
         self._need: set[int] = set()
@@ -262,19 +262,13 @@ class WorldNode:
                     self.tokens_kept += 1
 
     def _on_actuate(self, sample) -> None:
-        self._on_robot_msg(sample, P.Actuate)
-
-    def _on_radio(self, sample) -> None:
-        self._on_robot_msg(sample, P.Radio)
-
-    def _on_robot_msg(self, sample, kind: type) -> None:
-        """Decode and file an actuate or radio message for the tick being collected, on the
-        zenoh thread that delivers it; wake the tick loop once when the tick is complete
-        (one thread hop per tick instead of one per message)."""
+        """Decode and file an actuate message (command and radio broadcast) for the tick being
+        collected, on the zenoh thread that delivers it; wake the tick loop once when the tick
+        is complete (one thread hop per tick instead of one per message)."""
         t_rx = time.monotonic()
         key = str(sample.key_expr)
         try:
-            msg, _, _ = P.decode(sample.payload.to_bytes(), kind)
+            msg, _, _ = P.decode(sample.payload.to_bytes(), P.Actuate)
         except P.ProtocolError:
             self.reject()
             return
@@ -289,12 +283,12 @@ class WorldNode:
                     self.stale += 1  # after its tick closed (that tick counted it late already)
             else:
                 bad = False
-                if kind is P.Actuate:
-                    self._commands[rid] = msg.u
-                    self.latency.add(t_rx - self._sent_at)
-                else:
-                    self._radios[rid] = msg
-                if len(self._commands) == len(self._need) == len(self._radios) and self._need:
+                self._commands[rid] = msg.u
+                radio = msg.broadcast()
+                if radio is not None:  # None: its radio is silent this tick
+                    self._radios[rid] = radio
+                self.latency.add(t_rx - self._sent_at)
+                if len(self._commands) == len(self._need) and self._need:
                     self._complete.set()
         if bad:
             self.reject()
@@ -378,7 +372,7 @@ class WorldNode:
         return (self.world.t, rid, "leave")
 
     def _collect(self, until: float, wait_all: bool):
-        """Actuate and radio of the open tick from the live robots, until all arrived
+        """Actuate (with the radio broadcast) of the open tick from the live robots, until all arrived
         (lockstep) or the wall-clock time `until`. Returns (commands, radios) and closes the
         tick: anything for it that arrives later counts as late."""
         while True:
@@ -391,7 +385,7 @@ class WorldNode:
                 break
             if wait_all:
                 with self._tick_lock:
-                    waiting = self._need - (set(self._commands) & set(self._radios))
+                    waiting = self._need - set(self._commands)
                 if waiting and not self.members.any_alive(waiting):
                     break  # the robots still missing are gone (token vanished): don't wait
         with self._tick_lock:
@@ -422,7 +416,6 @@ class WorldNode:
             session.declare_queryable(P.key_join(run, "*"), self._on_join),
             session.liveliness().declare_subscriber(P.key_alive(run, "*"), self._on_alive, history=True),
             session.declare_subscriber(P.key_robot(run, "*", "actuate"), self._on_actuate),
-            session.declare_subscriber(P.key_robot(run, "*", "radio"), self._on_radio),
         ]
         block = zenoh.CongestionControl.BLOCK  # never drop a tick's messages silently
         pub_clock = session.declare_publisher(P.key_world(run, "clock"), congestion_control=block)
