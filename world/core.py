@@ -382,7 +382,17 @@ class World:
             return
         new = {i: (X[0], X[2], X[4]) for i, X in zip(ids, states)}
         new[T] = (tx, ty, None)
-        dist = {p: collide.signed_distance(new[p[0]], new[p[1]], hl, hw, r_t) for p in near}
+        # exact footprint distances only where they can matter: a pair whose centres are
+        # farther apart than its two bounding radii + release_m neither touches nor stays in
+        # contact (its distance is > release_m), so it needs none (issue 15: at 48 robots in
+        # a crowd this halves the separating-axes tests)
+        far_rr, far_rt = (2.0 * self.rc + c.release_m) ** 2, (self.rc + r_t + c.release_m) ** 2
+
+        def close(p) -> bool:
+            a, b = new[p[0]], new[p[1]]
+            return (a[0] - b[0]) ** 2 + (a[1] - b[1]) ** 2 <= (far_rt if T in p else far_rr)
+
+        dist = {p: collide.signed_distance(new[p[0]], new[p[1]], hl, hw, r_t) for p in near if close(p)}
         hits = [p for p, dd in dist.items() if dd < 0.0]
         vel = {i: (X[1], X[3]) for i, X in zip(ids, states)}
         vel[T] = (target[1], target[3])
@@ -431,7 +441,13 @@ class World:
                     X = states[index[x]]
                     X[0], X[1], X[2], X[3], X[4], X[5], X[6] = px, 0.0, py, 0.0, th, 0.0, 0.0
             new = cur
-            dist = {p: collide.signed_distance(new[p[0]], new[p[1]], hl, hw, r_t) for p in near}
+            # only pairs with a stopped body moved: the others keep their distance
+            for p in near:
+                if p[0] in stopped or p[1] in stopped:
+                    if close(p):
+                        dist[p] = collide.signed_distance(new[p[0]], new[p[1]], hl, hw, r_t)
+                    else:
+                        dist.pop(p, None)
         self.in_contact = set(hits) | {p for p in self.in_contact if dist.get(p, math.inf) <= c.release_m}
         self.new_contacts = tuple(events)
         self.contacts.extend(events)
