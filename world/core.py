@@ -35,6 +35,7 @@ KEY_SENSORS = 1
 KEY_SPAWN = 2
 KEY_RADIO = 3  # radio faults: packet-loss draws, per receiver
 KEY_PROXIMITY = 4  # proximity sensor noise, per robot (its own stream: no other draw moves)
+RADIO_NUMPY_MIN_PAIRS = 42  # (receiver, sender) pairs from which World.radio works in numpy (7 robots)
 
 
 def generator(seed: int, *key: int) -> np.random.Generator:
@@ -222,8 +223,10 @@ class World:
         the geometry of t_k, delivered with sense_{k+1}.
 
         sensors.reception for every (receiver, sender) pair, in numpy over all pairs at once
-        (992 pairs a tick at 32 robots; issue 15): receiver i draws its 7 normals per packet
-        from its own generator, in sender order, as sensors.reception would one by one."""
+        (992 pairs a tick at 32 robots; issue 15) from RADIO_NUMPY_MIN_PAIRS pairs on, packet
+        by packet below (the numbers then agree to an ulp of the log and atan2): receiver i
+        draws its 7 normals per packet from its own generator, in sender order, as
+        sensors.reception would one by one."""
         s = self.sc.sensors
         by_sender = sorted((r for r in radios if r.robot in self.robots), key=lambda r: r.robot)
         if not by_sender:
@@ -251,6 +254,9 @@ class World:
         if not receivers:
             return
         counts = [len(h) for h in heard]
+        if sum(counts) < RADIO_NUMPY_MIN_PAIRS:  # a few packets: numpy's per-call cost loses
+            self._radio_scalar(receivers, heard, draws, senders, by_sender, xy, cuts, faulty)
+            return
         S = np.concatenate(heard)
         W = np.concatenate(draws)
         rxy = np.repeat(np.array([xy[i] for i in receivers]), counts, axis=0)
@@ -280,6 +286,24 @@ class World:
             pending.extend(mine)
             self.radio_delivered += len(mine)
             pos += c
+
+    def _radio_scalar(self, receivers, heard, draws, senders, by_sender, xy, cuts, faulty) -> None:
+        """`radio` packet by packet with sensors._reception (math on floats), for few pairs."""
+        s, f = self.sc.sensors, self.sc.radio
+        payload = [(r.theta, r.v, r.phi, r.tau[0], r.tau[1]) for r in by_sender]
+        for i, idx, w in zip(receivers, heard, draws):
+            if f.delay_ticks:
+                pending = self.in_flight.setdefault(self.k + 1 + f.delay_ticks, {}).setdefault(i, [])
+            else:
+                pending = self.pending[i]
+            idx, w = idx.tolist(), w.tolist()
+            names = [senders[n] for n in idx]
+            keep = self._survivors(i, names, xy, cuts) if faulty else None
+            rx = xy[i]
+            for q, (n, j) in enumerate(zip(idx, names)):
+                if keep is None or keep[q]:
+                    pending.append(sensors._reception(rx, xy[j], j, payload[n], w[q], s))
+            self.radio_delivered += len(idx) if keep is None else sum(keep)
 
     def _survivors(self, i: int, senders: list[int], xy: dict, cuts: list) -> list[bool]:
         """Per packet to receiver i (senders in order): True if the radio faults let it through.
