@@ -167,6 +167,8 @@ def examples() -> list:
     return [
         P.Sense(robot=0, k=3, t_s=0.15, theta=0.1, v=0.2, phi=-0.3, tau_prev=(0.1, 0.2), u_prev=(0.3, 0.4),
                 camera=(5.5, 0.25), tracer=(1.0, -2.0), receptions=rec, n_alive=4),
+        P.Sense(robot=5, k=7, t_s=0.35, theta=-7.5, v=3.25, phi=0.125, tau_prev=(-0.5, 2.0), u_prev=(0.0, -1.0),
+                camera=None, tracer=(30.1, 4e-6), receptions=rec[1:], n_alive=2, proximity=((1.5, 0.3), (2.75, -1.0))),
         P.Sense(robot=2, k=0, t_s=0.0, theta=0.0, v=0.0, phi=0.0, tau_prev=(0.0, 0.0), u_prev=(0.0, 0.0),
                 camera=None, tracer=None, receptions=(), n_alive=1),
         P.Actuate(robot=1, k=9, u=(1e-300, -5.0)),
@@ -215,12 +217,19 @@ def numbers(value) -> list[float]:
 
 
 def as_stored(msg):
-    """The message as a protobuf body holds it: floats of SINGLE_PRECISION types as 32 bits."""
+    """The message as a protobuf body holds it without a grid (HPB.NO_STEPS): floats of
+    SINGLE_PRECISION types as 32 bits (but a Sense's t_s)."""
     import dataclasses as _d
 
     if type(msg).__name__ not in HPB.SINGLE_PRECISION:
         return msg
-    return _d.replace(msg, **{f.name: _f32(getattr(msg, f.name)) for f in _d.fields(msg) if f.name not in ("robot", "k")})
+    return _d.replace(msg, **{f.name: _f32(getattr(msg, f.name)) for f in _d.fields(msg)
+                              if f.name not in ("robot", "k", "t_s")})
+
+
+def sense_fields() -> list[str]:
+    """hunt.Sense's protobuf fields, in order (tools/hunt_pb.py: by columns)."""
+    return [name for name, _, _ in HPB.SENSE_HEAD] + [f for name, _ in HPB.NOISY_COLUMNS for f in (f"{name}_q", name)]
 
 
 # ------------------------------------------------------------------------- unit tests
@@ -233,7 +242,8 @@ def test_protobuf_of_every_message_reads_back_exactly_with_the_official_decoder(
     assert same(back, as_stored(msg))
     pb = HPB.message_classes(HPB.SCHEMA_DATA)[P.schema_name(msg)].FromString(data)
     assert no_unknown_fields(pb)
-    assert [f.name for f in pb.DESCRIPTOR.fields] == list(P.to_wire(msg))  # the protocol's fields, in order
+    fields = sense_fields() if isinstance(msg, P.Sense) else list(P.to_wire(msg))  # the protocol's, in order
+    assert [f.name for f in pb.DESCRIPTOR.fields] == fields
     sent, stored = np.array(numbers(P.to_wire(msg))), np.array(numbers(P.to_wire(back)))
     if type(msg).__name__ in HPB.SINGLE_PRECISION:  # 32-bit floats: within a relative 2^-24 (6e-8)
         assert np.allclose(stored, sent, rtol=F32_RTOL, atol=1e-38, equal_nan=True)
@@ -360,6 +370,142 @@ def test_a_format_1_json_recording_still_reads_back_exactly():
     buf.seek(0)
     got = [M.decode_message(m) for m in M.read_recording(buf, "old.mcap").messages()]
     assert len(got) == len(msgs) and all(same(a, b) for a, b in zip(got, msgs))
+
+
+FORMAT_2_SCHEMA = REPO / "tests" / "data" / "hunt-format2.txtpb"  # hunt.* of format 2, as its files carry it
+
+
+def format_2_schema() -> bytes:
+    from google.protobuf import descriptor_pb2, text_format
+
+    fds = text_format.Parse(FORMAT_2_SCHEMA.read_text(), descriptor_pb2.FileDescriptorSet())
+    return fds.SerializeToString(deterministic=True)
+
+
+def format_2_body(msg, classes) -> bytes:
+    """The body a format-2 recorder wrote for `msg`, made with the official protobuf encoder
+    from the format-2 schema: every protocol field by number, receptions and rows as messages."""
+    wire = P.to_wire(msg)
+    pb = classes[P.schema_name(msg)]()
+    for fd in pb.DESCRIPTOR.fields:
+        v = wire[fd.name]
+        if v is None:
+            continue
+        if fd.message_type is not None:
+            for item in v:
+                e = getattr(pb, fd.name).add()
+                if fd.message_type.name in ("Row", "FloatRow"):
+                    e.values.extend(item)
+                else:
+                    for f, x in zip(e.DESCRIPTOR.fields, item):
+                        setattr(e, f.name, x)
+        elif fd.is_repeated:
+            getattr(pb, fd.name).extend(v)
+        elif isinstance(v, dict):
+            setattr(pb, fd.name, json.dumps(v, separators=(",", ":")))
+        else:
+            setattr(pb, fd.name, v)
+    return pb.SerializeToString()
+
+
+def test_a_format_2_recording_still_reads_back_exactly():
+    """Files of format version 2 (every hunt.* type field by field, Sense and Radio floats at 32
+    bits, Estimate at 64) decode with the schema they carry, as they did."""
+    import dataclasses as _d
+
+    schema = format_2_schema()
+    classes = HPB.message_classes(schema)
+    assert "hunt.FloatReception" in classes and schema != HPB.SCHEMA_DATA
+    buf = io.BytesIO()
+    meta = M.recording_metadata("old", Scenario(), "lockstep", started_ns=1)
+    meta["format_version"] = "2"
+    w = M.RecordingWriter(buf, meta)
+    msgs = [m for m in examples() if not isinstance(m, (P.JoinRequest, P.JoinReply))]
+    for i, msg in enumerate(msgs):
+        name = P.schema_name(msg)
+        if not w.has_schema(name):
+            w.schema(name, schema, "protobuf")
+        w.message(w.channel(f"hunt/old/{i}", name), 10 + i, format_2_body(msg, classes), 10 + i, i + 1)
+    w.finish({})
+    buf.seek(0)
+    rec = M.read_recording(buf, "old.mcap")
+    assert not M.estimates_at_32_bits(rec.metadata)  # `hunt report` of it: the run's 64-bit estimates
+    got = [M.decode_message(m) for m in rec.messages()]
+
+    def stored(msg):  # format 2: Sense (t_s too) and Radio floats at 32 bits, the rest every bit
+        if type(msg).__name__ not in ("Sense", "Radio"):
+            return msg
+        return _d.replace(msg, **{f.name: _f32(getattr(msg, f.name)) for f in _d.fields(msg)
+                                  if f.name not in ("robot", "k")})
+    assert len(got) == len(msgs) and all(same(a, stored(b)) for a, b in zip(got, msgs))
+
+
+def test_sense_noisy_values_are_stored_on_a_grid_below_their_noise():
+    """hunt.Sense's noisy columns on the grid of the scenario's noise: a power-of-two step in
+    (sigma/16, sigma/8], each value within half a step; the exact values (own state, commands)
+    at 32 bits, t_s every bit; what reads back writes back to the same bytes."""
+    sensors = Scenario().sensors
+    steps = HPB.sense_steps(sensors)
+    for (name, attr), step in zip(HPB.NOISY_COLUMNS, steps):
+        sigma = getattr(sensors, attr)
+        assert sigma / 16 < step <= sigma / HPB.NOISE_STEP_FRACTION and math.frexp(step)[0] == 0.5, name
+    cls = HPB.message_classes(HPB.SCHEMA_DATA)["hunt.Sense"]
+    for msg in (m for m in examples() if isinstance(m, P.Sense)):
+        data = HPB.encode(msg, steps)
+        pb = cls.FromString(data)
+        assert no_unknown_fields(pb)
+        back = HPB.decode("hunt.Sense", data)
+        assert HPB.encode(back, steps) == data and same(HPB.decode("hunt.Sense", HPB.encode(back)), back)
+        assert back.t_s == msg.t_s and (back.robot, back.k, back.n_alive) == (msg.robot, msg.k, msg.n_alive)
+        exact = ("theta", "v", "phi", "tau_prev", "u_prev")
+        assert all(getattr(back, f) == _f32(getattr(msg, f)) for f in exact)
+        cols = dict(zip([n for n, _ in HPB.NOISY_COLUMNS], steps))
+        pairs = [("camera_range", msg.camera, back.camera, 0), ("camera_bearing", msg.camera, back.camera, 1),
+                 ("tracer_x", msg.tracer, back.tracer, 0), ("tracer_y", msg.tracer, back.tracer, 1)]
+        for name, a, b, i in pairs:
+            assert (a is None) == (b is None)
+            if a is not None:
+                assert abs(b[i] - a[i]) <= cols[name] / 2 and len(getattr(pb, f"{name}_q")) == 1, name
+        assert [r.sender for r in back.receptions] == [r.sender for r in msg.receptions]
+        for f in ("rss", "psi", "theta", "v", "phi", "tau1", "tau2"):
+            name = f"reception_{f}"
+            assert len(getattr(pb, f"{name}_q")) == len(msg.receptions) and not len(getattr(pb, name))
+            for r, r2 in zip(msg.receptions, back.receptions):
+                assert abs(getattr(r2, f) - getattr(r, f)) <= cols[name] / 2, name
+        assert len(back.proximity) == len(msg.proximity)
+        for (r, b), (r2, b2) in zip(msg.proximity, back.proximity):
+            assert abs(r2 - r) <= cols["proximity_range"] / 2 and abs(b2 - b) <= cols["proximity_bearing"] / 2
+    # no grid for noise-free sensors, without a scenario, or for a value beyond it: 32-bit floats
+    import dataclasses as _d
+
+    quiet = HPB.sense_steps(_d.replace(sensors, sigma_p=0.0, sigma_R=1e-7))
+    names = [n for n, _ in HPB.NOISY_COLUMNS]
+    assert quiet[names.index("reception_rss")] == 0.0 and quiet[names.index("camera_range")] == 0.0
+    assert HPB.sense_steps(None) == HPB.NO_STEPS
+    msg = examples()[0]
+    far = _d.replace(msg, tracer=(3e6, msg.tracer[1]))  # 3e6 / 0.125 > MAX_Q
+    for s, msg_ in ((quiet, msg), (steps, far)):
+        pb = cls.FromString(HPB.encode(msg_, s))
+        back = HPB.decode("hunt.Sense", HPB.encode(msg_, s))
+        if s is quiet:
+            assert pb.steps.reception_rss == 0.0 and not len(pb.reception_rss_q)
+            assert [r.rss for r in back.receptions] == [_f32(r.rss) for r in msg_.receptions]
+        else:
+            assert pb.steps.tracer_x == 0.0 and pb.steps.tracer_y == cols["tracer_y"]
+            assert back.tracer[0] == 3e6 and not len(pb.tracer_x_q) and len(pb.tracer_y_q) == 1
+    # a body whose columns disagree, or whose step is not a power of two, is refused
+    good = cls.FromString(HPB.encode(msg, steps))
+    for damage in ("drop a sender", "odd step", "both"):
+        bad = cls()
+        bad.CopyFrom(good)
+        if damage == "drop a sender":
+            del bad.reception_sender[-1]
+        elif damage == "odd step":
+            bad.steps.reception_psi = 0.003
+        else:
+            bad.reception_v.extend([1.0] * len(bad.reception_v_q))
+        with pytest.raises(P.ProtocolError):
+            HPB.decode("hunt.Sense", bad.SerializeToString())
 
 
 def test_scenario_toml_text_reads_back_as_the_scenario_dict():

@@ -1,20 +1,22 @@
 """Protobuf encoding of the hunt.* raw channels of a recording (MCAP message encoding and
 schema encoding "protobuf", the schema a FileDescriptorSet built at import from the protocol's
-dataclasses; no protoc, no generated code).
+dataclasses; no protoc, no generated code). This is recording format 3 (tools/mcap_io.py);
+files of format 2 carry their own FileDescriptorSet and are read with it (`decode(...,
+classes)`; their hunt.Sense has a list of hunt.FloatReception, read by the generic path below).
 
 One file "hunt.proto", package "hunt", syntax proto3; one message per protocol type
 (hunt.Sense, hunt.Truth, ...) plus hunt.Liveliness (made by the recorder) and the helper
-messages below. Field numbers follow the dataclass field order (1, 2, ...). Type mapping:
+messages below. Field numbers follow the dataclass field order (1, 2, ...), except in
+hunt.Sense (below). Type mapping:
     int                     int64
     float                   double, or float (32 bit) in the types of SINGLE_PRECISION
     bool / str              bool / string
     dict                    string holding the JSON text (JoinReply.scenario)
-    tuple[float, ...]       repeated double (packed); a fixed pair that may be None
-                            (Sense.camera, Sense.tracer) is empty when None
+    tuple[float, ...]       repeated double (packed); a fixed pair that may be None is empty
+                            when None
     tuple[int, ...]         repeated int64 (packed)
     tuple[tuple[float..]..] repeated hunt.Row {repeated double values = 1}
                             (hunt.FloatRow {repeated float values = 1} in SINGLE_PRECISION types)
-    tuple[Reception, ...]   repeated hunt.Reception {sender, rss, psi, theta, v, phi, tau1, tau2}
     Truth.events            repeated hunt.Event {double t_s = 1; int64 robot = 2; string kind = 3}
     Truth.contacts          repeated hunt.Contact {double t_s = 1; int64 a = 2; int64 b = 3; double speed = 4}
                             (a or b = -1: the target)
@@ -22,19 +24,43 @@ Every scalar field is written, zeros too (a reader sees exactly the value sent, 
 included). The writer is hand-rolled (struct); the reader is the protobuf package's decoder,
 so every read checks the writer against the official implementation.
 
-Precision: SINGLE_PRECISION types are the sensor messages (hunt.Sense: what the world measured
-for an agent, every value carrying sensor noise; hunt.Radio: an agent's noisy broadcast).
-Their floats are stored as 32-bit floats: a relative step of 6e-8, i.e. at least 10^4 times
-finer than the smallest noise standard deviation of the scenario ([sensors] sigma_* >= 0.01 on
-values of order 1-100). Truth, Estimate, Actuate, Clock and Stats keep every bit (64-bit):
-`hunt report` computes from Truth, Estimate and Stats alone, so it gives the numbers the run
-gave. (docs/ARCHITECTURE.md "Recordings" has the measured sizes.)
+hunt.Sense is stored by columns, its noisy values as scaled integers (SENSE_FIELDS):
+    robot 1, k 2, t_s 3 (double), theta 4, v 5, phi 6 (float: the robot's own state, exact),
+    tau_prev 7, u_prev 8 (repeated float), n_alive 9, steps 10 (hunt.SenseSteps),
+    reception_sender 11 (repeated int64), then for each noisy column NAME of NOISY_COLUMNS
+    (camera_range, camera_bearing, tracer_x, tracer_y, reception_rss ... reception_tau2,
+    proximity_range, proximity_bearing) two fields: NAME_q (repeated sint64) and NAME
+    (repeated float). The i-th value of column NAME is NAME_q[i] x steps.NAME when
+    steps.NAME > 0, else NAME[i] (a 32-bit float); the other field is empty. Receptions are
+    row i of the reception_* columns (sender reception_sender[i]); the camera and the tracer
+    are columns of 0 or 1 value (None: 0); proximity returns are rows of proximity_range,
+    proximity_bearing.
+
+Precision (a recording choice; the wire between processes is float64 throughout):
+  * quantized: the noisy sensor values of hunt.Sense (radio receptions, camera, tracer,
+    proximity: true value + Table 1 noise drawn by the world). Column NAME is stored on a
+    grid of step = the largest power of two <= sigma / NOISE_STEP_FRACTION (sigma: its
+    [sensors] noise standard deviation in the recorder's scenario), i.e. between sigma/16 and
+    sigma/8: the rounding's rms error is <= step / sqrt(12) <= sigma / 27.7, which adds at
+    most 0.07 % to the noise's standard deviation. A column whose sigma gives a step below
+    MIN_STEP (sigma < 7.6e-6: noise-free sensors), a recorder without a scenario, or a
+    message whose value would need |NAME_q| > MAX_Q, is stored as 32-bit floats instead
+    (steps.NAME = 0). Every stored value is a 32-bit float exactly (|q| <= 2^24).
+  * 32-bit floats (SINGLE_PRECISION): the rest of hunt.Sense (the robot's own theta, v, phi,
+    tau_prev, u_prev), hunt.Radio (an agent's broadcast payload) and hunt.Estimate (the filter
+    outputs: relative step 6e-8, the filters' errors are ~1e-2 m). The run's estimate errors
+    are defined on the estimates rounded to 32 bits (tools/metrics.py), so `hunt sim`,
+    `hunt up` and `hunt report` print the same numbers.
+  * 64-bit, every bit: Truth, Actuate, Clock, Stats (`hunt report` computes from Truth,
+    Estimate and Stats alone).
+(docs/ARCHITECTURE.md "Recordings" and docs/BENCHMARKS.md have the measured sizes.)
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import struct
 import types
 import typing
@@ -49,7 +75,27 @@ PACKAGE = "hunt"
 FILE_NAME = "hunt.proto"
 ENCODING = "protobuf"
 LIVELINESS = "hunt.Liveliness"
-SINGLE_PRECISION = frozenset({"Sense", "Radio"})
+SINGLE_PRECISION = frozenset({"Sense", "Radio", "Estimate"})
+SENSE_STEPS = "SenseSteps"
+NOISE_STEP_FRACTION = 8  # a noisy column's step: the largest power of two <= sigma / this
+MIN_STEP = 2.0**-20  # a smaller step (sigma < 7.6e-6): the column is stored as 32-bit floats
+MAX_STEP = 2.0**20  # a reader refuses steps outside [MIN_STEP, MAX_STEP] or not a power of two
+MAX_Q = 1 << 24  # |scaled integer| at most: every stored value is then a 32-bit float exactly
+# hunt.Sense's noisy columns (name, [sensors] noise sigma of its values), in field order
+NOISY_COLUMNS = (
+    ("camera_range", "sigma_R"), ("camera_bearing", "sigma_psi_cam"),
+    ("tracer_x", "sigma_tracer_x"), ("tracer_y", "sigma_tracer_y"),
+    ("reception_rss", "sigma_p"), ("reception_psi", "sigma_psi"), ("reception_theta", "sigma_theta"),
+    ("reception_v", "sigma_v"), ("reception_phi", "sigma_phi"), ("reception_tau1", "sigma_tau"),
+    ("reception_tau2", "sigma_tau"),
+    ("proximity_range", "sigma_prox_R"), ("proximity_bearing", "sigma_prox_psi"),
+)
+# hunt.Sense: (name, number, type) of its fields before the noisy columns
+SENSE_HEAD = (("robot", 1, "int64"), ("k", 2, "int64"), ("t_s", 3, "double"), ("theta", 4, "float"),
+              ("v", 5, "float"), ("phi", 6, "float"), ("tau_prev", 7, "floats"), ("u_prev", 8, "floats"),
+              ("n_alive", 9, "int64"), ("steps", 10, "steps"), ("reception_sender", 11, "ints"))
+_FIRST_COLUMN = 12  # column i: NAME_q = 12 + 2 i, NAME = 13 + 2 i
+NO_STEPS = (0.0,) * len(NOISY_COLUMNS)  # every noisy column as 32-bit floats
 _U64 = (1 << 64) - 1
 _RECEPTION_FIELDS = tuple(f.name for f in dataclasses.fields(Reception))
 _EVENT_FIELDS = (("t_s", "double"), ("robot", "int64"), ("kind", "string"))
@@ -118,11 +164,9 @@ def _file() -> descriptor_pb2.FileDescriptorProto:
     rep, dbl, flt = _FD.LABEL_REPEATED, _FD.TYPE_DOUBLE, _FD.TYPE_FLOAT
     for row, ftype in (("Row", dbl), ("FloatRow", flt)):
         _field(fd.message_type.add(name=row), "values", 1, ftype, rep)
-    for rec, ftype in (("Reception", dbl), ("FloatReception", flt)):
-        m = fd.message_type.add(name=rec)
-        _field(m, "sender", 1, _FD.TYPE_INT64)
-        for i, name in enumerate(_RECEPTION_FIELDS[1:], start=2):
-            _field(m, name, i, ftype)
+    st = fd.message_type.add(name=SENSE_STEPS)
+    for i, (name, _) in enumerate(NOISY_COLUMNS, start=1):
+        _field(st, name, i, dbl)
     ev = fd.message_type.add(name="Event")
     for i, (name, t) in enumerate(_EVENT_FIELDS, start=1):
         _field(ev, name, i, {"double": dbl, "int64": _FD.TYPE_INT64, "string": _FD.TYPE_STRING}[t])
@@ -133,6 +177,19 @@ def _file() -> descriptor_pb2.FileDescriptorProto:
         single = type_name in SINGLE_PRECISION
         real = flt if single else dbl
         m = fd.message_type.add(name=type_name)
+        if type_name == "Sense":
+            types_ = {"int64": (_FD.TYPE_INT64, 0), "double": (dbl, 0), "float": (flt, 0), "floats": (flt, rep),
+                      "ints": (_FD.TYPE_INT64, rep)}
+            for name, number, t in SENSE_HEAD:
+                if t == "steps":
+                    _field(m, name, number, _FD.TYPE_MESSAGE, type_name=f".{PACKAGE}.{SENSE_STEPS}")
+                else:
+                    ftype, label = types_[t]
+                    _field(m, name, number, ftype, label or _FD.LABEL_OPTIONAL)
+            for i, (name, _) in enumerate(NOISY_COLUMNS):
+                _field(m, f"{name}_q", _FIRST_COLUMN + 2 * i, _FD.TYPE_SINT64, rep)
+                _field(m, name, _FIRST_COLUMN + 2 * i + 1, flt, rep)
+            continue
         for number, (name, kind) in enumerate(kinds, start=1):
             if kind == _INT:
                 _field(m, name, number, _FD.TYPE_INT64)
@@ -148,9 +205,6 @@ def _file() -> descriptor_pb2.FileDescriptorProto:
                 _field(m, name, number, _FD.TYPE_INT64, rep)
             elif kind == _ROWS:
                 _field(m, name, number, _FD.TYPE_MESSAGE, rep, ".hunt.FloatRow" if single else ".hunt.Row")
-            elif kind == _RECEPTIONS:
-                _field(m, name, number, _FD.TYPE_MESSAGE, rep,
-                       ".hunt.FloatReception" if single else ".hunt.Reception")
             elif kind == _EVENTS:
                 _field(m, name, number, _FD.TYPE_MESSAGE, rep, ".hunt.Event")
             elif kind == _CONTACTS:
@@ -240,28 +294,6 @@ def _field_writer(kind: int, name: str, number: int, single: bool):
                 out.append(ltag + _varint(len(inner)) + inner)
             return b"".join(out)
         return rows
-    if kind == _RECEPTIONS:
-        # sender (field 1, varint), then rss, psi, theta, v, phi, tau1, tau2 (fields 2..8)
-        assert len(_RECEPTION_FIELDS) == 8, _RECEPTION_FIELDS
-        tags = [(i << 3) | wire for i in range(2, 9)]
-        tail = struct.Struct("<" + ("B" + fmt) * 7)
-        small = struct.Struct("<BBBB" + ("B" + fmt) * 7)  # the whole record of a sender < 128
-        small_len = 2 + tail.size
-        t2, t3, t4, t5, t6, t7, t8 = tags
-        tag0 = ltag[0]
-
-        def receptions(v) -> bytes:
-            out = []
-            for r in v:
-                if 0 <= r.sender < 128:
-                    out.append(small.pack(tag0, small_len, 0x08, r.sender, t2, r.rss, t3, r.psi, t4, r.theta,
-                                          t5, r.v, t6, r.phi, t7, r.tau1, t8, r.tau2))
-                else:
-                    body = b"\x08" + _varint(r.sender) + tail.pack(t2, r.rss, t3, r.psi, t4, r.theta, t5, r.v,
-                                                                   t6, r.phi, t7, r.tau1, t8, r.tau2)
-                    out.append(ltag + _varint(len(body)) + body)
-            return b"".join(out)
-        return receptions
     if kind == _EVENTS:
         head = struct.Struct("<Bd")
 
@@ -279,8 +311,103 @@ def _field_writer(kind: int, name: str, number: int, single: bool):
     raise TypeError(f"no writer for field {name} of kind {kind}")
 
 
+def sense_steps(sensors=None) -> tuple[float, ...]:
+    """The step of each of hunt.Sense's NOISY_COLUMNS for a scenario's [sensors] (an
+    agent.params.SensorParams): the largest power of two <= sigma / NOISE_STEP_FRACTION, or 0
+    (32-bit floats) where that is below MIN_STEP, and everywhere without sensors (None)."""
+    if sensors is None:
+        return NO_STEPS
+    out = []
+    for _, attr in NOISY_COLUMNS:
+        sigma = float(getattr(sensors, attr))
+        step = 2.0 ** math.floor(math.log2(sigma / NOISE_STEP_FRACTION)) if sigma > 0 and math.isfinite(sigma) else 0.0
+        out.append(step if MIN_STEP <= step <= MAX_STEP else 0.0)
+    return tuple(out)
+
+
+_ZIGZAG = [_varint(z) for z in range(1 << 16)]  # packed varint of a zigzag code < 2^16
+
+
+def _packed_sint(tag: bytes, qs: list[int]) -> bytes:
+    try:
+        body = b"".join([_ZIGZAG[(q << 1) ^ (q >> 63)] for q in qs])
+    except IndexError:  # a code of 2^16 or more: the long way
+        body = b"".join([_varint((q << 1) ^ (q >> 63)) for q in qs])
+    return tag + _varint(len(body)) + body
+
+
+def _packed_float(tag: bytes, vals) -> bytes:
+    return tag + _varint(4 * len(vals)) + struct.pack(f"<{len(vals)}f", *vals)
+
+
+def _tag(number: int, wire: int) -> bytes:
+    return _varint((number << 3) | wire)
+
+
+def _compile_sense():
+    """A function (Sense, steps) -> bytes (hunt.Sense by columns, module docstring)."""
+    head = struct.Struct("<BdBfBfBf")  # t_s (3), theta (4), v (5), phi (6)
+    t3, t4, t5, t6 = (3 << 3) | 1, (4 << 3) | 5, (5 << 3) | 5, (6 << 3) | 5
+    tau_w, u_w = _field_writer(_FLOATS, "tau_prev", 7, True), _field_writer(_FLOATS, "u_prev", 8, True)
+    steps_tag, sender_tag = _tag(10, 2), _tag(11, 2)
+    q_tags = [_tag(_FIRST_COLUMN + 2 * i, 2) for i in range(len(NOISY_COLUMNS))]
+    f_tags = [_tag(_FIRST_COLUMN + 2 * i + 1, 2) for i in range(len(NOISY_COLUMNS))]
+    step_fmt = struct.Struct("<" + "Bd" * len(NOISY_COLUMNS))
+    step_tags = [(i << 3) | 1 for i in range(1, len(NOISY_COLUMNS) + 1)]
+    steps_body_cache: dict[tuple, bytes] = {}
+    names = _RECEPTION_FIELDS[1:]
+    assert names == ("rss", "psi", "theta", "v", "phi", "tau1", "tau2"), names
+
+    def steps_field(steps: tuple) -> bytes:
+        out = steps_body_cache.get(steps)
+        if out is None:
+            body = step_fmt.pack(*(x for pair in zip(step_tags, steps) for x in pair))
+            out = steps_body_cache[steps] = steps_tag + _varint(len(body)) + body
+            if len(steps_body_cache) > 64:
+                steps_body_cache.clear()
+        return out
+
+    def encode(msg, steps: tuple = NO_STEPS) -> bytes:
+        rs = msg.receptions
+        cam, tr, prox = msg.camera, msg.tracer, msg.proximity
+        rows = [(r.rss, r.psi, r.theta, r.v, r.phi, r.tau1, r.tau2) for r in rs]
+        cols = [
+            (cam[0],) if cam is not None else (), (cam[1],) if cam is not None else (),
+            (tr[0],) if tr is not None else (), (tr[1],) if tr is not None else (),
+            *(zip(*rows) if rows else ((),) * 7),
+            tuple(p[0] for p in prox), tuple(p[1] for p in prox),
+        ]
+        used = steps
+        parts = []
+        for i, vals in enumerate(cols):
+            if not vals:
+                continue
+            step = steps[i]
+            if step:
+                inv = 1.0 / step
+                qs = [round(x * inv) for x in vals]
+                if max(qs) <= MAX_Q and min(qs) >= -MAX_Q:
+                    parts.append(_packed_sint(q_tags[i], qs))
+                    continue
+                used = used[:i] + (0.0,) + used[i + 1:]  # too large for the grid: 32-bit floats
+            parts.append(_packed_float(f_tags[i], vals))
+        out = [
+            b"\x08", _varint(msg.robot), b"\x10", _varint(msg.k),
+            head.pack(t3, msg.t_s, t4, msg.theta, t5, msg.v, t6, msg.phi),
+            tau_w(msg.tau_prev), u_w(msg.u_prev), b"\x48", _varint(msg.n_alive), steps_field(used),
+        ]
+        if rs:
+            body = b"".join([_varint(r.sender) for r in rs])
+            out += [sender_tag, _varint(len(body)), body]
+        return b"".join(out + parts)
+
+    return encode
+
+
 def _compile(type_name: str):
     """A function msg -> bytes for protocol type `type_name`."""
+    if type_name == "Sense":
+        return _compile_sense()
     single = type_name in SINGLE_PRECISION
     getters = []
     writers = []
@@ -289,7 +416,7 @@ def _compile(type_name: str):
         writers.append(_field_writer(kind, name, number, single))
     pairs = tuple(zip(getters, writers))
 
-    def encode(msg) -> bytes:
+    def encode(msg, steps=None) -> bytes:
         return b"".join([w(getattr(msg, name)) for name, w in pairs])
 
     return encode
@@ -305,10 +432,11 @@ class _Alive:
         self.alive = alive
 
 
-def encode(msg) -> bytes:
-    """The protobuf bytes of a (decoded, valid) protocol message. OverflowError / ValueError
-    for what protobuf cannot hold (an integer beyond 64 bits)."""
-    return _ENCODERS[type(msg).__name__](msg)
+def encode(msg, steps: tuple = NO_STEPS) -> bytes:
+    """The protobuf bytes of a (decoded, valid) protocol message; `steps` (sense_steps) the
+    grid of a hunt.Sense's noisy columns (default: none, 32-bit floats). OverflowError /
+    ValueError for what protobuf cannot hold (an integer beyond 64 bits, a non-finite value)."""
+    return _ENCODERS[type(msg).__name__](msg, steps)
 
 
 def encode_liveliness(alive: bool) -> bytes:
@@ -318,7 +446,52 @@ def encode_liveliness(alive: bool) -> bytes:
 # ------------------------------------------------------------------------------ reading
 
 
+def _bad(name: str, what: str) -> P.ProtocolError:
+    return P.ProtocolError(f"field '{name}': {what}")
+
+
+def _column(pb, steps, name: str) -> list[float]:
+    """The values of noisy column `name` of a hunt.Sense (format 3)."""
+    q, f = getattr(pb, f"{name}_q"), getattr(pb, name)
+    if not len(q):
+        return list(f)
+    if len(f):
+        raise _bad(name, "both scaled integers and floats")
+    step = getattr(steps, name)
+    if not (MIN_STEP <= step <= MAX_STEP and math.frexp(step)[0] == 0.5):
+        raise _bad(f"steps.{name}", f"not a power of two in [2^-20, 2^20], got {step!r}")
+    if max(q) > MAX_Q or min(q) < -MAX_Q:
+        raise _bad(f"{name}_q", f"magnitude above {MAX_Q}")
+    return [x * step for x in q]
+
+
+def _sense_columns(pb) -> dict:
+    """The wire body of a hunt.Sense stored by columns (format 3, module docstring)."""
+    steps = pb.steps
+    col = {name: _column(pb, steps, name) for name, _ in NOISY_COLUMNS}
+    body = {name: getattr(pb, name) for name in ("robot", "k", "t_s", "theta", "v", "phi", "n_alive")}
+    body["tau_prev"], body["u_prev"] = list(pb.tau_prev), list(pb.u_prev)
+    for key, (a, b) in (("camera", ("camera_range", "camera_bearing")), ("tracer", ("tracer_x", "tracer_y"))):
+        n = len(col[a])
+        if n != len(col[b]) or n > 1:
+            raise _bad(key, f"columns {a} and {b} of {n} and {len(col[b])} values (0 or 1 each)")
+        body[key] = [col[a][0], col[b][0]] if n else None
+    senders = list(pb.reception_sender)
+    names = [f"reception_{f}" for f in _RECEPTION_FIELDS[1:]]
+    for name in names:
+        if len(col[name]) != len(senders):
+            raise _bad(name, f"{len(col[name])} values for {len(senders)} senders")
+    body["receptions"] = [list(r) for r in zip(senders, *(col[n] for n in names))]
+    pr, pb_ = col["proximity_range"], col["proximity_bearing"]
+    if len(pr) != len(pb_):
+        raise _bad("proximity_bearing", f"{len(pb_)} values for {len(pr)} ranges")
+    body["proximity"] = [[r, b] for r, b in zip(pr, pb_)]
+    return body
+
+
 def _wire(type_name: str, pb) -> dict:
+    if type_name == "Sense" and "receptions" not in pb.DESCRIPTOR.fields_by_name:
+        return _sense_columns(pb)
     body = {}
     for name, kind in KINDS[type_name]:
         v = getattr(pb, name)

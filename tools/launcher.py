@@ -29,7 +29,7 @@ from agent.params import Scenario
 from agent.transport import ENV_KEYS, open_session
 from tools.acl import RunCredentials, robot_user
 from tools.agent_server import AgentProcess, AgentServer, agent_server_enabled
-from tools.runlog import RunLog, contact_dict
+from tools.runlog import RunLog, contact_dict, round_estimates
 
 PR_SET_PDEATHSIG = 1
 
@@ -360,8 +360,9 @@ class RunLogBuilder:
     (or (tick, robot) for an estimate) replaces the earlier one, as a dict by key would.
     Arrays grow when a higher robot id appears. Row layout as tools.sim builds it."""
 
-    def __init__(self, sc: Scenario, clock: str):
+    def __init__(self, sc: Scenario, clock: str, estimates_32: bool = True):
         self.sc, self.clock = sc, clock
+        self.estimates_32 = estimates_32  # False: a recording's 64-bit estimates (format <= 2)
         self.K = sc.run.steps + 1
         self.N = 0
         self.ticks: set[int] = set()  # ticks with a truth message
@@ -452,11 +453,14 @@ class RunLogBuilder:
         membership = [{"t_s": t_s, "robot": r, "event": kind}
                       for k in sorted(self.events) for t_s, r, kind in self.events[k]]
         contacts = [contact_dict(c) for k in sorted(self.contacts) for c in self.contacts[k]]
+        a = {name: np.ascontiguousarray(v) for name, v in a.items()}
+        if self.estimates_32:  # as a recording holds them
+            round_estimates(a["est_rel"], a["est_target"], a["est_force"])
         return RunLog(
             t=np.arange(self.K) * self.sc.run.dt_s,
             membership=membership,
             contacts=contacts,
-            **{name: np.ascontiguousarray(v) for name, v in a.items()},
+            **a,
             **RunLog.facts(self.sc, self.clock),
         )
 

@@ -18,8 +18,10 @@ Layout of a recording (one run):
 
 Channels: one per (key expression, message type), topic = the zenoh key, message encoding
 and schema encoding "protobuf", schema name = the protocol's `hunt.<Type>`, schema data the
-FileDescriptorSet of tools/hunt_pb.py (format version 2; version 1 files, JSON with JSON
-Schemas, are still read). log_time = receive time (ns since the epoch), publish_time = the
+FileDescriptorSet of tools/hunt_pb.py (format version 3: hunt.Sense by columns with its noisy
+values on a grid finer than their noise, Sense, Radio and Estimate floats at 32 bits; format 2
+files, protobuf with every hunt.* type field by field, are read with the schemas they carry;
+version 1 files, JSON with JSON Schemas, are still read). log_time = receive time (ns since the epoch), publish_time = the
 sender's stamp_ns (log_time when the sender put 0), sequence = the sender's seq, or the
 channel's own count where the sender gives none (tools/recorder.py). The Foxglove channels
 (tools/foxglove.py) carry the official foxglove-sdk protobuf schemas.
@@ -64,8 +66,10 @@ CHUNK_BYTES = 64 * 1024  # uncompressed records per chunk, at most
 INDEX_TYPES = IndexType.ALL & ~IndexType.MESSAGE  # chunk, attachment, metadata indexes
 FLUSH_INTERVAL_S = 1.0  # a chunk with messages is closed at the latest this long after its first
 FORMAT = "huntswarm-recording"
-FORMAT_VERSION = 2  # 1: JSON bodies with JSON Schemas (read still), 2: protobuf
-READ_FORMAT_VERSIONS = ("1", "2")
+FORMAT_VERSION = 3  # 1: JSON bodies with JSON Schemas, 2: protobuf (both read still), 3: protobuf
+# with hunt.Sense by columns, its noisy values on a grid below their noise, Estimate at 32 bits
+READ_FORMAT_VERSIONS = ("1", "2", "3")
+ESTIMATES_32_BIT_FROM = 3  # the first format that stores hunt.Estimate at 32 bits
 METADATA_NAME = "huntswarm"
 END_METADATA_NAME = "huntswarm.end"
 RECOVERED_METADATA_NAME = "huntswarm.recovered"
@@ -458,16 +462,37 @@ class RawMessage:
     sequence: int
     data: bytes
     encoding: str = MESSAGE_ENCODING  # the channel's message encoding
+    schema_data: bytes | None = None  # the schema the file carries (None: this build's)
+
+
+_CLASSES: dict[bytes, dict] = {}  # a file's FileDescriptorSet -> its message classes
+
+
+def _classes(schema_data: bytes | None) -> dict | None:
+    if schema_data is None or schema_data == HPB.SCHEMA_DATA:
+        return None
+    classes = _CLASSES.get(schema_data)
+    if classes is None:
+        try:
+            classes = HPB.message_classes(schema_data)
+        except Exception as exc:  # not a FileDescriptorSet (protobuf's DecodeError, TypeError, ...)
+            raise P.ProtocolError(f"field '<schema>': not a protobuf schema ({type(exc).__name__})") from None
+        if len(_CLASSES) >= 16:
+            _CLASSES.clear()
+        _CLASSES[schema_data] = classes
+    return classes
 
 
 def decode_message(m: RawMessage):
     """The protocol message of a raw channel's message (protobuf, or JSON in a version-1
-    file), validated by `protocol.decode`. Raises protocol.ProtocolError naming the field."""
+    file), validated by `protocol.decode`: decoded with the schema the file carries, so a
+    file of an earlier format (2) reads as it was written. Raises protocol.ProtocolError
+    naming the field."""
     if m.encoding == JSON_ENCODING:
         return message_from_json(m.schema, m.data, m.sequence, m.publish_time)
     if m.encoding != MESSAGE_ENCODING:
         raise P.ProtocolError(f"field '<message>': message encoding {m.encoding!r} is not protobuf or json")
-    return HPB.decode(m.schema, m.data, m.sequence, m.publish_time)
+    return HPB.decode(m.schema, m.data, m.sequence, m.publish_time, _classes(m.schema_data))
 
 
 @dataclass
@@ -512,9 +537,19 @@ class Recording:
         try:
             for schema, channel, message in self._reader.iter_messages(topics=topics, log_time_order=True):
                 yield RawMessage(schema.name if schema is not None else "", channel.topic, message.log_time,
-                                 message.publish_time, message.sequence, message.data, channel.message_encoding)
+                                 message.publish_time, message.sequence, message.data, channel.message_encoding,
+                                 schema.data if schema is not None else None)
         except (McapError, struct.error, EOFError, zstandard.ZstdError) as exc:
             raise TruncatedRecordingError(_truncated_text(self.name, f"a chunk is unreadable: {exc}")) from None
+
+
+def estimates_at_32_bits(metadata: dict[str, str]) -> bool:
+    """True if a recording of this "huntswarm" metadata holds its estimates at 32 bits (and its
+    run's estimate errors were computed from them: tools/runlog.round_estimates)."""
+    try:
+        return int(metadata.get("format_version", "")) >= ESTIMATES_32_BIT_FROM
+    except ValueError:
+        return True
 
 
 def _truncated_text(name: str, why: str = "") -> str:

@@ -12,7 +12,8 @@ Life of the recorder:
      only at twice the bound), and so is a message that waited longer than MAX_AGE_S (not
      truth or clock), so the recorder's lag and memory stay bounded under a flood;
      the main thread decodes each message (protocol.decode: a malformed one is counted and
-     dropped), writes it as protobuf (tools/hunt_pb.py) on the channel of its key and type,
+     dropped), writes it as protobuf (tools/hunt_pb.py; hunt.Sense's noisy values on the grid
+     of the scenario's noise, `sense_steps`) on the channel of its key and type,
      and draws the Foxglove scene from each truth message (tools/foxglove.py; every Foxglove
      message goes through `_write_fox`);
   4. ends `grace_s` after the world's Clock says "done" (trailing estimates and stats), or
@@ -84,6 +85,8 @@ class Recorder:
         self.inbox: queue.SimpleQueue = queue.SimpleQueue()
         self.stop = threading.Event()  # set by SIGTERM / SIGINT
         self.scene = F.SceneBuilder(F.SceneParams.from_scenario(scenario))
+        # the grid of hunt.Sense's noisy values, from the scenario's noise (none without one)
+        self.sense_steps = HPB.sense_steps(scenario.sensors if scenario is not None else None)
         self.counts: Counter = Counter()  # schema name -> messages written
         self.rejected: Counter = Counter()  # key -> malformed messages dropped
         self.end_at: float | None = None
@@ -226,7 +229,7 @@ class Recorder:
             self.rejected[key] += 1
             return
         try:
-            data = HPB.encode(msg)
+            data = HPB.encode(msg, self.sense_steps)
         except (OverflowError, ValueError, struct.error):  # valid on the wire, not in protobuf (an int > 64 bits)
             self.rejected[key] += 1
             return

@@ -69,7 +69,9 @@ def load_run(path: str) -> RunData:
         topics = sorted({t for t, s in rec.channels() if _wanted(run, t, s)})
         clock = rec.clock
         # one message at a time into the arrays: a long recording is not held as objects
-        builder = RunLogBuilder(sc, clock)
+        # a file of format 3 holds its estimates at 32 bits, as its run computed with them; an
+        # earlier one every bit, as its run did: either way `hunt report` prints what the run did
+        builder = RunLogBuilder(sc, clock, estimates_32=M.estimates_at_32_bits(rec.metadata))
         stats: P.Stats | None = None
         span_ns: list[int] = []  # [first, last] log_time of a truth message
         for m in rec.messages(topics) if topics else ():

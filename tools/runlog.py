@@ -13,6 +13,9 @@ Shapes (K ticks, N robot slots; a slot is NaN while that robot is absent):
     est_rel      (K, N, N, 2) robot i's estimate of p_j - p_i (NaN where i has no filter for j)
     est_target   (K, N, 4)    robot i's estimate of X_it = X_t - X_Ci (Eq 76)
     est_force    (K, N, 2)    robot i's estimate of F_t (Eq 90)
+                 (the estimates at the precision a recording holds them, 32-bit floats:
+                 every producer rounds them with `round_estimates`, so `hunt sim`, `hunt up`
+                 and `hunt report` compute the estimate errors from the same numbers)
     membership   list of {"t_s": float, "robot": int, "event": "join" | "leave"}
     contacts     list of {"t_s": float, "a": int, "b": int, "relative_speed_mps": float}, the
                  world's contact events (a body is a robot id or -1, the target; a < b)
@@ -25,6 +28,23 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+
+
+ESTIMATE_DTYPE = np.float32  # the estimates' precision in a recording (tools/hunt_pb.py)
+_ROUND_CHUNK = 1 << 20  # elements rounded at a time (a long 32-robot run's est_rel is ~GB)
+
+
+def round_estimates(*arrays: np.ndarray) -> None:
+    """Round float64 estimate arrays in place to the nearest ESTIMATE_DTYPE value (as a
+    recording stores them): a relative step of 6e-8, against estimation errors of ~1e-2."""
+    for a in arrays:
+        if not a.flags.c_contiguous:
+            a[...] = a.astype(ESTIMATE_DTYPE)
+            continue
+        flat = a.reshape(-1)  # a view
+        for s in range(0, flat.size, _ROUND_CHUNK):
+            part = flat[s:s + _ROUND_CHUNK]
+            part[...] = part.astype(ESTIMATE_DTYPE)
 
 
 def contact_dict(c) -> dict:

@@ -14,7 +14,7 @@ import numpy as np
 
 from agent.brain import Brain
 from agent.params import Scenario
-from tools.runlog import RunLog, contact_dict
+from tools.runlog import RunLog, contact_dict, round_estimates
 from world.core import World
 
 
@@ -119,6 +119,7 @@ class LogBuilder:
 
     def build(self, clock: str = "inprocess") -> RunLog:
         self._write_rows()
+        round_estimates(self.est_rel, self.est_target, self.est_force)  # as a recording holds them
         sc = self.sc
         return RunLog(
             t=self.t,
