@@ -609,7 +609,9 @@ def test_foxglove_messages_of_a_scene_decode_and_delete_robots_that_left():
     tf = {t.child_frame_id: t for t in next(m for k, t, m in msgs if t == F.TOPIC_TF).transforms}
     assert set(tf) == {"robot/0", "robot/1", "robot/2", "target"}
     assert (tf["robot/1"].translation.x, tf["robot/1"].translation.y) == (1.0, -1.0)  # truth's x, y at k = 0
-    assert math.isclose(2 * math.atan2(tf["robot/1"].rotation.z, tf["robot/1"].rotation.w), 0.3, abs_tol=1e-12)
+    # the quaternion on its grid: the angle within 4 grid steps
+    assert math.isclose(2 * math.atan2(tf["robot/1"].rotation.z, tf["robot/1"].rotation.w), 0.3,
+                        abs_tol=4 * F.QUATERNION_GRID)
 
 
 def test_default_recording_path_and_no_record():

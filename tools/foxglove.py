@@ -76,7 +76,12 @@ CHANNELS: dict[str, ChannelDef] = {
 }
 
 LOG_LEVELS = {"info": FM.LogLevel.Info, "warning": FM.LogLevel.Warning, "error": FM.LogLevel.Error}
-DIGITS = 4  # decimals kept in drawn coordinates (0.1 mm; the raw channels keep the values)
+# drawn coordinates and rotations on binary grids (the raw channels keep the values): a
+# multiple of a power of two leaves the low bytes of its 64-bit float zero, which zstd
+# compresses (a decimal rounding leaves them random: 0.3 MB more in a 16-robot 30 s file)
+GRID_M = 2.0**-13  # m, 0.12 mm
+QUATERNION_GRID = 2.0**-20  # quaternion components (norm within 1e-6 of 1)
+_INV_GRID, _INV_QGRID = 1.0 / GRID_M, 1.0 / QUATERNION_GRID
 _WHITE = FM.Color(r=1.0, g=1.0, b=1.0, a=1.0)
 _IDENTITY = FM.Pose(position=FM.Vector3(x=0.0, y=0.0, z=0.0), orientation=FM.Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
 # tab10: robot i gets _PALETTE[i % 10]
@@ -99,17 +104,23 @@ def color(robot: int | None, alpha: float = 1.0) -> FM.Color:
     return FM.Color(r=r, g=g, b=b, a=alpha)
 
 
+def grid(v: float) -> float:
+    """v on the GRID_M grid (a non-finite v as it is)."""
+    return round(v * _INV_GRID) * GRID_M if math.isfinite(v) else v
+
+
 def vec(x: float, y: float, z: float = 0.0) -> FM.Vector3:
-    return FM.Vector3(x=round(x, DIGITS), y=round(y, DIGITS), z=round(z, DIGITS))
+    return FM.Vector3(x=grid(x), y=grid(y), z=grid(z))
 
 
 def point(x: float, y: float, z: float = 0.0) -> FM.Point3:
-    return FM.Point3(x=round(x, DIGITS), y=round(y, DIGITS), z=round(z, DIGITS))
+    return FM.Point3(x=grid(x), y=grid(y), z=grid(z))
 
 
 def yaw(theta: float) -> FM.Quaternion:
-    """Quaternion of a rotation by theta about z."""
-    return FM.Quaternion(x=0.0, y=0.0, z=math.sin(0.5 * theta), w=math.cos(0.5 * theta))
+    """Quaternion of a rotation by theta about z (components on QUATERNION_GRID)."""
+    return FM.Quaternion(x=0.0, y=0.0, z=round(math.sin(0.5 * theta) * _INV_QGRID) * QUATERNION_GRID,
+                         w=round(math.cos(0.5 * theta) * _INV_QGRID) * QUATERNION_GRID)
 
 
 def pose(x: float, y: float, z: float = 0.0, theta: float = 0.0) -> FM.Pose:
