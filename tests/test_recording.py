@@ -10,6 +10,8 @@ name per test, every process ended by PID) and check the file against what was s
     decoder): the foxglove.* schemas are foxglove-sdk's and have the official Foxglove fields,
     the hunt.* bodies decode to valid protocol messages; one SceneUpdate per tick with every
     live robot; every channel's sequence counts up, the log channel's log_time never goes back;
+  * the recorded run's size per robot-minute within its measured value (issue 13); hunt.Sense's
+    noisy values on the grid of their noise; a format-2 file still reads as it was written;
   * a SIGKILLed recorder: `hunt mcap recover` keeps all but the last open chunk (<= 64 KiB);
   * robots joining and leaving while recording appear as new channels and in
     `hunt report`'s membership_events;
@@ -99,6 +101,12 @@ MEMBERSHIP_RUN_S = 16.0
 # schemas whose every message carries its sender's sequence (the others get the channel's count)
 SENDER_SEQUENCED = {"hunt.Sense", "hunt.Actuate", "hunt.Radio", "hunt.Estimate", "hunt.Truth"}
 DISK_LIMIT_KIB = 400  # "disk full" after 400 KiB: a few dozen chunks of a 4-robot run
+# size of the recorded run (4 robots, 20 s lockstep): 0.504 MB per robot-minute measured with
+# recording format 3 (format 2: 0.65; issue 13's bound, 0.8 at 16 robots, is measured by
+# benchmarks/bench_recording_size.py: 0.78, docs/BENCHMARKS.md); a recorder that sheds under
+# load writes less, never more
+RECORDED_MB_PER_ROBOT_MINUTE = 0.504
+SIZE_TOLERANCE = 1.10  # message sizes vary a little with the run's noise and the live robots
 
 
 def field_types(cls) -> dict[str, str]:
@@ -675,6 +683,14 @@ def test_report_of_the_recording_equals_hunt_up(recorded):
     assert rep["wall_s"] == up["wall_s"]  # both are the world's tick-loop time from its Stats
     assert "hunt record: wrote" in recorded["up"].stderr()
     no_traceback(recorded["up"], recorded["report"])
+
+
+@pytest.mark.slow
+def test_the_recording_is_within_its_size(recorded):
+    sc = load_scenario("hunt", duration=20.0)
+    mb = recorded["file"].stat().st_size / 1e6 / (sc.run.robots * sc.run.duration_s / 60.0)
+    print(f"\n[recorded run] {mb:.3f} MB per robot-minute")
+    assert mb <= RECORDED_MB_PER_ROBOT_MINUTE * SIZE_TOLERANCE
 
 
 @pytest.mark.slow

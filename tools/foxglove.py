@@ -110,11 +110,19 @@ def grid(v: float) -> float:
 
 
 def vec(x: float, y: float, z: float = 0.0) -> FM.Vector3:
-    return FM.Vector3(x=grid(x), y=grid(y), z=grid(z))
+    try:
+        return FM.Vector3(x=round(x * _INV_GRID) * GRID_M, y=round(y * _INV_GRID) * GRID_M,
+                          z=round(z * _INV_GRID) * GRID_M)
+    except (ValueError, OverflowError):  # NaN, inf
+        return FM.Vector3(x=grid(x), y=grid(y), z=grid(z))
 
 
 def point(x: float, y: float, z: float = 0.0) -> FM.Point3:
-    return FM.Point3(x=grid(x), y=grid(y), z=grid(z))
+    try:
+        return FM.Point3(x=round(x * _INV_GRID) * GRID_M, y=round(y * _INV_GRID) * GRID_M,
+                         z=round(z * _INV_GRID) * GRID_M)
+    except (ValueError, OverflowError):  # NaN, inf
+        return FM.Point3(x=grid(x), y=grid(y), z=grid(z))
 
 
 def yaw(theta: float) -> FM.Quaternion:

@@ -49,11 +49,11 @@ Precision (a recording choice; the wire between processes is float64 throughout)
   * 32-bit floats (SINGLE_PRECISION): the rest of hunt.Sense (the robot's own theta, v, phi,
     tau_prev, u_prev), hunt.Radio (an agent's broadcast payload) and hunt.Estimate (the filter
     outputs: relative step 6e-8, the filters' errors are ~1e-2 m). The run's estimate errors
-    are defined on the estimates rounded to 32 bits (tools/metrics.py), so `hunt sim`,
-    `hunt up` and `hunt report` print the same numbers.
+    are defined on the estimates rounded to 32 bits (tools/runlog.round_estimates), so
+    `hunt sim`, `hunt up` and `hunt report` print the same numbers.
   * 64-bit, every bit: Truth, Actuate, Clock, Stats (`hunt report` computes from Truth,
     Estimate and Stats alone).
-(docs/ARCHITECTURE.md "Recordings" and docs/BENCHMARKS.md have the measured sizes.)
+(docs/ARCHITECTURE.md "Recording"; docs/BENCHMARKS.md "Recording size" has the sizes.)
 """
 
 from __future__ import annotations
@@ -66,6 +66,7 @@ import types
 import typing
 
 import msgpack
+import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from agent import protocol as P
@@ -325,14 +326,8 @@ def sense_steps(sensors=None) -> tuple[float, ...]:
     return tuple(out)
 
 
-_ZIGZAG = [_varint(z) for z in range(1 << 16)]  # packed varint of a zigzag code < 2^16
-
-
 def _packed_sint(tag: bytes, qs: list[int]) -> bytes:
-    try:
-        body = b"".join([_ZIGZAG[(q << 1) ^ (q >> 63)] for q in qs])
-    except IndexError:  # a code of 2^16 or more: the long way
-        body = b"".join([_varint((q << 1) ^ (q >> 63)) for q in qs])
+    body = b"".join([_varint((q << 1) ^ (q >> 63)) for q in qs])  # zigzag
     return tag + _varint(len(body)) + body
 
 
@@ -349,7 +344,7 @@ def _compile_sense():
     head = struct.Struct("<BdBfBfBf")  # t_s (3), theta (4), v (5), phi (6)
     t3, t4, t5, t6 = (3 << 3) | 1, (4 << 3) | 5, (5 << 3) | 5, (6 << 3) | 5
     tau_w, u_w = _field_writer(_FLOATS, "tau_prev", 7, True), _field_writer(_FLOATS, "u_prev", 8, True)
-    steps_tag, sender_tag = _tag(10, 2), _tag(11, 2)
+    steps_tag = _tag(10, 2)
     q_tags = [_tag(_FIRST_COLUMN + 2 * i, 2) for i in range(len(NOISY_COLUMNS))]
     f_tags = [_tag(_FIRST_COLUMN + 2 * i + 1, 2) for i in range(len(NOISY_COLUMNS))]
     step_fmt = struct.Struct("<" + "Bd" * len(NOISY_COLUMNS))
@@ -367,38 +362,64 @@ def _compile_sense():
                 steps_body_cache.clear()
         return out
 
+    cls = _CLASSES[f"{PACKAGE}.Sense"]  # the receptions' columns: quantized by numpy, written by upb
+    first_rx = [n for n, _ in NOISY_COLUMNS].index("reception_rss")
+    rx = range(first_rx, first_rx + len(names))
+    rx_q = [f"{NOISY_COLUMNS[i][0]}_q" for i in rx]
+    rx_f = [NOISY_COLUMNS[i][0] for i in rx]
+    inv_cache: dict[tuple, np.ndarray] = {}
+
+    def small(i: int, vals, steps: tuple, parts: list) -> bool:
+        """Column i (camera, tracer, proximity: a few values) into parts; False: as floats."""
+        step = steps[i]
+        if step:
+            inv = 1.0 / step
+            qs = [round(x * inv) for x in vals]
+            if max(qs) <= MAX_Q and min(qs) >= -MAX_Q:
+                parts.append(_packed_sint(q_tags[i], qs))
+                return True
+        parts.append(_packed_float(f_tags[i], vals))
+        return not step
+
     def encode(msg, steps: tuple = NO_STEPS) -> bytes:
-        rs = msg.receptions
         cam, tr, prox = msg.camera, msg.tracer, msg.proximity
-        rows = [(r.rss, r.psi, r.theta, r.v, r.phi, r.tau1, r.tau2) for r in rs]
-        cols = [
-            (cam[0],) if cam is not None else (), (cam[1],) if cam is not None else (),
-            (tr[0],) if tr is not None else (), (tr[1],) if tr is not None else (),
-            *(zip(*rows) if rows else ((),) * 7),
-            tuple(p[0] for p in prox), tuple(p[1] for p in prox),
-        ]
-        used = steps
+        used = list(steps)
         parts = []
-        for i, vals in enumerate(cols):
-            if not vals:
-                continue
-            step = steps[i]
-            if step:
-                inv = 1.0 / step
-                qs = [round(x * inv) for x in vals]
-                if max(qs) <= MAX_Q and min(qs) >= -MAX_Q:
-                    parts.append(_packed_sint(q_tags[i], qs))
-                    continue
-                used = used[:i] + (0.0,) + used[i + 1:]  # too large for the grid: 32-bit floats
-            parts.append(_packed_float(f_tags[i], vals))
+        smalls = []
+        if cam is not None:
+            smalls += [(0, (cam[0],)), (1, (cam[1],))]
+        if tr is not None:
+            smalls += [(2, (tr[0],)), (3, (tr[1],))]
+        if prox:
+            smalls += [(len(NOISY_COLUMNS) - 2, [p[0] for p in prox]), (len(NOISY_COLUMNS) - 1, [p[1] for p in prox])]
+        for i, vals in smalls:
+            if not small(i, vals, steps, parts):
+                used[i] = 0.0  # too large for the grid: 32-bit floats
+        rs = msg.receptions
+        if rs:
+            a = np.array([(r.rss, r.psi, r.theta, r.v, r.phi, r.tau1, r.tau2) for r in rs])
+            key = steps[first_rx:first_rx + len(names)]
+            inv = inv_cache.get(key)
+            if inv is None:
+                inv = inv_cache[key] = np.array([1.0 / x if x else 0.0 for x in key])
+                if len(inv_cache) > 64:
+                    inv_cache.clear()
+            q = np.rint(a * inv)
+            fits = (np.abs(q).max(axis=0) <= MAX_Q).tolist()
+            qcols = q.astype(np.int64).T.tolist()
+            pb = cls(reception_sender=[r.sender for r in rs])
+            for j, i in enumerate(rx):
+                if steps[i] and fits[j]:
+                    getattr(pb, rx_q[j]).extend(qcols[j])
+                else:
+                    getattr(pb, rx_f[j]).extend(a[:, j].tolist())
+                    used[i] = 0.0
+            parts.append(pb.SerializeToString())
         out = [
             b"\x08", _varint(msg.robot), b"\x10", _varint(msg.k),
             head.pack(t3, msg.t_s, t4, msg.theta, t5, msg.v, t6, msg.phi),
-            tau_w(msg.tau_prev), u_w(msg.u_prev), b"\x48", _varint(msg.n_alive), steps_field(used),
+            tau_w(msg.tau_prev), u_w(msg.u_prev), b"\x48", _varint(msg.n_alive), steps_field(tuple(used)),
         ]
-        if rs:
-            body = b"".join([_varint(r.sender) for r in rs])
-            out += [sender_tag, _varint(len(body)), body]
         return b"".join(out + parts)
 
     return encode
