@@ -286,13 +286,20 @@ def _field_writer(kind: int, name: str, number: int, single: bool):
         return lambda v: _len_field(ltag, json.dumps(v, allow_nan=False, separators=(",", ":")).encode())
     if kind == _ROWS:
         size = struct.calcsize(fmt)
+        heads: dict[int, tuple[bytes, struct.Struct]] = {}  # row length -> (its tags and lengths, packer)
+
+        def head(n: int) -> tuple[bytes, struct.Struct]:
+            if n not in heads:
+                inner = size * n + 1 + len(_varint(size * n)) if n else 0
+                heads[n] = (ltag + _varint(inner) + (b"\x0a" + _varint(size * n) if n else b""),
+                            struct.Struct(f"<{n}{fmt}"))
+            return heads[n]
 
         def rows(v) -> bytes:
             out = []
             for row in v:
-                n = size * len(row)
-                inner = b"\x0a" + _varint(n) + struct.pack(f"<{len(row)}{fmt}", *row) if row else b""
-                out.append(ltag + _varint(len(inner)) + inner)
+                h = heads.get(len(row)) or head(len(row))
+                out.append(h[0] + h[1].pack(*row))
             return b"".join(out)
         return rows
     if kind == _EVENTS:
@@ -369,16 +376,26 @@ def _compile_sense():
     rx_f = [NOISY_COLUMNS[i][0] for i in rx]
     inv_cache: dict[tuple, np.ndarray] = {}
 
+    f1 = struct.Struct("<Bf")  # the body of a 1-value float column: length 4, the float
+
     def small(i: int, vals, steps: tuple, parts: list) -> bool:
-        """Column i (camera, tracer, proximity: a few values) into parts; False: as floats."""
+        """Column i (camera, tracer, proximity: a few values) into parts; False: it was to be
+        quantized but did not fit, it is floats."""
         step = steps[i]
         if step:
-            inv = 1.0 / step
-            qs = [round(x * inv) for x in vals]
-            if max(qs) <= MAX_Q and min(qs) >= -MAX_Q:
-                parts.append(_packed_sint(q_tags[i], qs))
-                return True
-        parts.append(_packed_float(f_tags[i], vals))
+            if len(vals) == 1:
+                q = round(vals[0] / step)
+                if -MAX_Q <= q <= MAX_Q:
+                    z = _varint((q << 1) ^ (q >> 63))
+                    parts.append(q_tags[i] + _BYTES[len(z)] + z)
+                    return True
+            else:
+                inv = 1.0 / step
+                qs = [round(x * inv) for x in vals]
+                if max(qs) <= MAX_Q and min(qs) >= -MAX_Q:
+                    parts.append(_packed_sint(q_tags[i], qs))
+                    return True
+        parts.append(f_tags[i] + f1.pack(4, vals[0]) if len(vals) == 1 else _packed_float(f_tags[i], vals))
         return not step
 
     def encode(msg, steps: tuple = NO_STEPS) -> bytes:
