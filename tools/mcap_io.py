@@ -21,10 +21,10 @@ and schema encoding "protobuf", schema name = the protocol's `hunt.<Type>`, sche
 FileDescriptorSet of tools/hunt_pb.py (format version 3: hunt.Sense by columns with its noisy
 values on a grid finer than their noise, Sense, Radio and Estimate floats at 32 bits; format 2
 files, protobuf with every hunt.* type field by field, are read with the schemas they carry;
-version 1 files, JSON with JSON Schemas, are still read). log_time = receive time (ns since the epoch), publish_time = the
-sender's stamp_ns (log_time when the sender put 0), sequence = the sender's seq, or the
-channel's own count where the sender gives none (tools/recorder.py). The Foxglove channels
-(tools/foxglove.py) carry the official foxglove-sdk protobuf schemas.
+version 1 files, JSON with JSON Schemas, are still read). log_time = receive time (ns since
+the epoch), publish_time = the sender's stamp_ns (log_time when the sender put 0), sequence =
+the sender's seq, or the channel's own count where the sender gives none (tools/recorder.py).
+The Foxglove channels (tools/foxglove.py) carry the official foxglove-sdk protobuf schemas.
 """
 
 from __future__ import annotations
