@@ -147,7 +147,8 @@ def handler_cost(path: Path, scratch: Path, limit: int = 40_000) -> dict:
                 items.append((_DATA, m.log_time, m.topic, P.encode(msg, m.sequence, m.publish_time)))
                 if len(items) >= limit:
                     break
-    r = Recorder(str(scratch), run, "unused", sc, clock)
+    # no age limit: the replayed receive times are old, every message would be shed as stale
+    r = Recorder(str(scratch), run, "unused", sc, clock, max_age_s=1e9)
     f = r.open_file()
     t0 = time.process_time()
     for item in items:
