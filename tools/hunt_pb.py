@@ -21,10 +21,11 @@ hunt.Sense (below). Type mapping:
     Truth.contacts          repeated hunt.Contact {double t_s = 1; int64 a = 2; int64 b = 3; double speed = 4}
                             (a or b = -1: the target)
 Every scalar field is written, zeros too (a reader sees exactly the value sent, -0.0 and NaN
-included). The writer is hand-rolled (struct); the reader is the protobuf package's decoder,
-so every read checks the writer against the official implementation.
+included). The writer is hand-rolled (struct; hunt.Sense's reception columns go through the
+protobuf package's encoder); the reader is the protobuf package's decoder, so every read
+checks the writer against the official implementation.
 
-hunt.Sense is stored by columns, its noisy values as scaled integers (SENSE_FIELDS):
+hunt.Sense is stored by columns, its noisy values as scaled integers (SENSE_HEAD, NOISY_COLUMNS):
     robot 1, k 2, t_s 3 (double), theta 4, v 5, phi 6 (float: the robot's own state, exact),
     tau_prev 7, u_prev 8 (repeated float), n_alive 9, steps 10 (hunt.SenseSteps),
     reception_sender 11 (repeated int64), then for each noisy column NAME of NOISY_COLUMNS
@@ -473,7 +474,7 @@ class _Alive:
 def encode(msg, steps: tuple = NO_STEPS) -> bytes:
     """The protobuf bytes of a (decoded, valid) protocol message; `steps` (sense_steps) the
     grid of a hunt.Sense's noisy columns (default: none, 32-bit floats). OverflowError /
-    ValueError for what protobuf cannot hold (an integer beyond 64 bits, a non-finite value)."""
+    ValueError for what protobuf cannot hold (an integer beyond 64 bits)."""
     return _ENCODERS[type(msg).__name__](msg, steps)
 
 
