@@ -528,11 +528,25 @@ def _sense_columns(pb) -> dict:
     return body
 
 
+# the defaults of the protocol's fields that have one: a field added after a file was written
+# is absent from the schema that file carries, and reads as its default
+_DEFAULTS = {name: {f.name: f.default for f in dataclasses.fields(cls) if f.default is not dataclasses.MISSING}
+             for name, cls in P.MESSAGE_TYPES.items()}
+
+
 def _wire(type_name: str, pb) -> dict:
-    if type_name == "Sense" and "receptions" not in pb.DESCRIPTOR.fields_by_name:
+    present = pb.DESCRIPTOR.fields_by_name
+    if type_name == "Sense" and "receptions" not in present:
         return _sense_columns(pb)
     body = {}
     for name, kind in KINDS[type_name]:
+        if name not in present:  # a file older than the field
+            defaults = _DEFAULTS.get(type_name, {})
+            if name not in defaults:
+                raise _bad(name, "not in the schema the file carries")
+            d = defaults[name]
+            body[name] = [list(x) if isinstance(x, tuple) else x for x in d] if isinstance(d, tuple) else d
+            continue
         v = getattr(pb, name)
         if kind in (_INT, _BOOL, _FLOAT, _STR):
             body[name] = v
