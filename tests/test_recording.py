@@ -440,7 +440,10 @@ def test_a_format_2_recording_still_reads_back_exactly():
     assert not M.estimates_at_32_bits(rec.metadata)  # `hunt report` of it: the run's 64-bit estimates
     got = [M.decode_message(m) for m in rec.messages()]
 
-    def stored(msg):  # format 2: Sense (t_s too) and Radio floats at 32 bits, the rest every bit
+    def stored(msg):  # format 2: Sense (t_s too) and Radio floats at 32 bits, the rest every bit;
+        # a field the protocol gained later is not in the file: it reads as its default
+        held = classes[P.schema_name(msg)].DESCRIPTOR.fields_by_name
+        msg = _d.replace(msg, **{f.name: f.default for f in _d.fields(msg) if f.name not in held})
         if type(msg).__name__ not in ("Sense", "Radio"):
             return msg
         return _d.replace(msg, **{f.name: _f32(getattr(msg, f.name)) for f in _d.fields(msg)
