@@ -227,11 +227,13 @@ def numbers(value) -> list[float]:
 
 def as_stored(msg):
     """The message as a protobuf body holds it without a grid (HPB.NO_STEPS): floats of
-    SINGLE_PRECISION types as 32 bits (but a Sense's t_s)."""
+    SINGLE_PRECISION types as 32 bits (but a Sense's t_s), and the SINGLE_FIELDS."""
     import dataclasses as _d
 
-    if type(msg).__name__ not in HPB.SINGLE_PRECISION:
-        return msg
+    name = type(msg).__name__
+    if name not in HPB.SINGLE_PRECISION:
+        single = {f for t, f in HPB.SINGLE_FIELDS if t == name and getattr(msg, f) is not None}
+        return _d.replace(msg, **{f: _f32(getattr(msg, f)) for f in single}) if single else msg
     return _d.replace(msg, **{f.name: _f32(getattr(msg, f.name)) for f in _d.fields(msg)
                               if f.name not in ("robot", "k", "t_s")})
 
@@ -254,7 +256,8 @@ def test_protobuf_of_every_message_reads_back_exactly_with_the_official_decoder(
     fields = sense_fields() if isinstance(msg, P.Sense) else list(P.to_wire(msg))  # the protocol's, in order
     assert [f.name for f in pb.DESCRIPTOR.fields] == fields
     sent, stored = np.array(numbers(P.to_wire(msg))), np.array(numbers(P.to_wire(back)))
-    if type(msg).__name__ in HPB.SINGLE_PRECISION:  # 32-bit floats: within a relative 2^-24 (6e-8)
+    if type(msg).__name__ in HPB.SINGLE_PRECISION or any(t == type(msg).__name__ for t, _ in HPB.SINGLE_FIELDS):
+        # 32-bit floats: within a relative 2^-24 (6e-8); the 64-bit fields exactly (same())
         assert np.allclose(stored, sent, rtol=F32_RTOL, atol=1e-38, equal_nan=True)
     else:  # every bit
         assert stored.tobytes() == sent.tobytes()

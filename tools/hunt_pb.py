@@ -48,11 +48,11 @@ Precision (a recording choice; the wire between processes is float64 throughout)
     message whose value would need |NAME_q| > MAX_Q, is stored as 32-bit floats instead
     (steps.NAME = 0). Every stored value is a 32-bit float exactly (|q| <= 2^24).
   * 32-bit floats (SINGLE_PRECISION): the rest of hunt.Sense (the robot's own theta, v, phi,
-    tau_prev, u_prev), hunt.Radio (an agent's broadcast payload) and hunt.Estimate (the filter
+    tau_prev, u_prev), hunt.Radio and Actuate.radio (an agent's broadcast payload) and hunt.Estimate (the filter
     outputs: relative step 6e-8, the filters' errors are ~1e-2 m). The run's estimate errors
     are defined on the estimates rounded to 32 bits (tools/runlog.round_estimates), so
     `hunt sim`, `hunt up` and `hunt report` print the same numbers.
-  * 64-bit, every bit: Truth, Actuate, Clock, Stats (`hunt report` computes from Truth,
+  * 64-bit, every bit: Truth, Actuate (but its radio), Clock, Stats (`hunt report` computes from Truth,
     Estimate and Stats alone).
 (docs/ARCHITECTURE.md "Recording"; docs/BENCHMARKS.md "Recording size" has the sizes.)
 """
@@ -78,6 +78,9 @@ FILE_NAME = "hunt.proto"
 ENCODING = "protobuf"
 LIVELINESS = "hunt.Liveliness"
 SINGLE_PRECISION = frozenset({"Sense", "Radio", "Estimate"})
+# single fields at 32 bits in a type that is otherwise 64-bit: Actuate's radio broadcast (the
+# payload hunt.Radio held at 32 bits before issue 15 moved it into the actuate message)
+SINGLE_FIELDS = frozenset({("Actuate", "radio")})
 SENSE_STEPS = "SenseSteps"
 NOISE_STEP_FRACTION = 8  # a noisy column's step: the largest power of two <= sigma / this
 MIN_STEP = 2.0**-20  # a smaller step (sigma < 7.6e-6): the column is stored as 32-bit floats
@@ -202,7 +205,7 @@ def _file() -> descriptor_pb2.FileDescriptorProto:
             elif kind in (_STR, _JSON):
                 _field(m, name, number, _FD.TYPE_STRING)
             elif kind in (_FLOATS, _OPT_FLOATS):
-                _field(m, name, number, real, rep)
+                _field(m, name, number, flt if (type_name, name) in SINGLE_FIELDS else real, rep)
             elif kind == _INTS:
                 _field(m, name, number, _FD.TYPE_INT64, rep)
             elif kind == _ROWS:
@@ -452,7 +455,7 @@ def _compile(type_name: str):
     writers = []
     for number, (name, kind) in enumerate(KINDS[type_name], start=1):
         getters.append(name)
-        writers.append(_field_writer(kind, name, number, single))
+        writers.append(_field_writer(kind, name, number, single or (type_name, name) in SINGLE_FIELDS))
     pairs = tuple(zip(getters, writers))
 
     def encode(msg, steps=None) -> bytes:
