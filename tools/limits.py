@@ -51,6 +51,7 @@ SIZE_SLACK_B = 1024
 REPORT_S = 10.0  # s wall between two reports of the monitor (only when something was cut)
 MONITOR_RING = 1 << 16  # samples the monitor's subscribers hold between two drains
 DRAIN_S = 0.02  # s between two drains of the monitor's subscribers when they were empty
+DRAIN_BATCH = 1024  # samples per subscriber and pass: the reports come on time under any flood
 
 # (family, key under hunt/<run>/, zenoh message kinds the size bound applies to)
 FAMILIES = (
@@ -186,10 +187,12 @@ class CutMonitor:
         self.thread = threading.Thread(target=self._loop, name="cut-monitor", daemon=True)
         self.thread.start()
 
-    def _drain(self) -> int:
+    def _drain(self, most: int = MONITOR_RING) -> int:
+        """Count what the subscribers hold, at most `most` samples of each (so that a flood
+        faster than this thread cannot keep it from its reports)."""
         n = 0
         for sub in self.subs:
-            while True:
+            for _ in range(most):
                 try:
                     sample = sub.try_recv()
                 except Exception:  # undeclared while closing
@@ -254,11 +257,12 @@ class CutMonitor:
     def _loop(self) -> None:
         next_report = time.monotonic() + self.report_s
         while not self.stop.is_set():
-            if not self._drain():
-                self.stop.wait(DRAIN_S)
+            n = self._drain(DRAIN_BATCH)
             if time.monotonic() >= next_report:
                 next_report = time.monotonic() + self.report_s
                 self.report()
+            if not n:
+                self.stop.wait(DRAIN_S)
 
     def close(self) -> None:
         self.stop.set()
