@@ -356,7 +356,7 @@ def _receptions(v) -> tuple[Reception, ...]:
     """Sense.receptions. Fast path for a well-formed list (every packet 8 items: an int
     sender >= 0, then 7 finite floats within +-MAX_ABS, the signal strength within
     +-MAX_RSS_DB), checked a whole list at a time by C-level builtins instead of per item
-    (at 32 robots 62 packets: 90 -> ~25 us, issue 15); anything else goes item by item
+    (62 packets: 75 us instead of ~90; the whole Sense decode 117 -> 103 us; issue 15); anything else goes item by item
     through `_reception`, which names the offending item."""
     if type(v) is list and 0 < len(v) <= MAX_ITEMS and set(map(type, v)) == {list} and set(map(len, v)) == {8}:
         senders = [r[0] for r in v]

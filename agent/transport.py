@@ -134,3 +134,21 @@ def has_router(session) -> bool:
         return any(True for _ in session.info.routers_zid())
     except Exception:  # a closed session: no router
         return False
+
+
+def drain(sub, on_sample, most: int | None = None) -> int:
+    """Hand what a channel subscriber (zenoh.handlers.FifoChannel / RingChannel) holds to
+    `on_sample`, at most `most` samples (None: until it is empty); 0 once it is undeclared.
+    For processes that only collect: one thread drains every few ms instead of a Python
+    thread woken per message (issue 15). Returns the samples handed on."""
+    n = 0
+    while most is None or n < most:
+        try:
+            sample = sub.try_recv()
+        except zenoh.ZError:  # undeclared while closing
+            break
+        if sample is None:
+            break
+        on_sample(sample)
+        n += 1
+    return n

@@ -26,7 +26,7 @@ import numpy as np
 
 from agent import protocol as P
 from agent.params import Scenario
-from agent.transport import ENV_KEYS, open_session
+from agent.transport import ENV_KEYS, drain, open_session
 from tools.acl import RunCredentials, robot_user
 from tools.agent_server import AgentProcess, AgentServer, agent_server_enabled
 from tools.runlog import RunLog, contact_dict, round_estimates
@@ -277,27 +277,17 @@ class Collector:
     def subscribe_estimates(self, session, key: str):
         """The estimates (N a tick) into a FIFO channel that one thread drains every
         ESTIMATE_DRAIN_S, instead of a callback that wakes a Python thread for each (issue 15).
-        A full channel holds zenoh's delivery back (nothing lost). Returns the subscriber;
-        stop_estimates() drains what is left."""
+        A full channel holds zenoh's delivery back (nothing lost); stop_estimates() drains
+        what is left."""
         import zenoh
 
         self._est_sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(ESTIMATE_FIFO))
         self._est_stop = threading.Event()
         self._est_thread = threading.Thread(target=self._drain_loop, name="estimates", daemon=True)
         self._est_thread.start()
-        return self._est_sub
 
     def _drain_estimates(self) -> int:
-        n = 0
-        while True:
-            try:
-                sample = self._est_sub.try_recv()
-            except Exception:  # undeclared
-                return n
-            if sample is None:
-                return n
-            self.on_estimate(sample)
-            n += 1
+        return drain(self._est_sub, self.on_estimate)
 
     def _drain_loop(self) -> None:
         while not self._est_stop.is_set():

@@ -20,9 +20,10 @@ a lockstep tick with no robot takes microseconds), and the ACL keeps them the wo
 
 Counting. The size filters act on the router's egress (towards each session), so the
 router's own subscribers still see every put and `CutMonitor` applies the same bound to count
-what was cut, exactly (its subscribers fill ring buffers that one thread drains every
-DRAIN_S: no thread wakes per message, issue 15; a flood that overruns MONITOR_RING samples
-within one drain, > 3 million messages a second, would be undercounted); the rate filter acts on ingress (it must be per session), and
+what was cut, exactly (its subscribers fill ring buffers that one thread drains, DRAIN_BATCH
+samples a pass, every DRAIN_S when idle: no thread wakes per message, issue 15; a flood
+faster than that thread counts for long enough to overrun MONITOR_RING samples is
+undercounted: the counts are then a lower bound); the rate filter acts on ingress (it must be per session), and
 `RateCutTap` counts zenoh's own trace line for each message it drops. Both per run and key
 family: printed by the router every REPORT_S while anything is cut and at its exit, and
 published as a warning LogLine on hunt/<run>/log/router, which the recorder writes into the
@@ -43,6 +44,7 @@ from collections import Counter
 
 from agent import protocol as P
 from agent.estimate import Reception
+from agent.transport import drain
 
 MAX_ROBOTS = 256  # robots a run may have for the default size bounds (`hunt router --max-robots`)
 DEFAULT_MAX_HZ = 20_000.0  # per robot key and session: 50 us between two actuates
@@ -180,28 +182,17 @@ class CutMonitor:
         # truth still holds, only its cuts go uncounted (with the ACL only the world sends truth)
         import zenoh
 
-        # ring buffers, drained by one thread (_loop): a callback per put would wake a Python
-        # thread for each of the run's 4N + 1 messages a tick (at 32 robots 15 % of the
-        # lockstep tick rate, issue 15)
+        # ring buffers, drained by one thread (_loop): a callback per put woke a Python thread
+        # for each of the run's messages (router CPU per tick at 32 robots 5.1 -> 3.6-4.3 ms
+        # with the drain, issue 15)
         self.subs = [session.declare_subscriber(key, zenoh.handlers.RingChannel(MONITOR_RING)) for key in MONITORED]
         self.thread = threading.Thread(target=self._loop, name="cut-monitor", daemon=True)
         self.thread.start()
 
-    def _drain(self, most: int = MONITOR_RING) -> int:
+    def _drain(self, most: int | None = None) -> int:
         """Count what the subscribers hold, at most `most` samples of each (so that a flood
         faster than this thread cannot keep it from its reports)."""
-        n = 0
-        for sub in self.subs:
-            for _ in range(most):
-                try:
-                    sample = sub.try_recv()
-                except Exception:  # undeclared while closing
-                    break
-                if sample is None:
-                    break
-                self._on_sample(sample)
-                n += 1
-        return n
+        return sum(drain(sub, self._on_sample, most) for sub in self.subs)
 
     def _on_sample(self, sample) -> None:
         key = str(sample.key_expr)
