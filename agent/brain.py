@@ -111,10 +111,11 @@ class Brain:
         if R_R is None:  # c.R_R_for depends on the group size only (params are frozen)
             R_R = self._R_R[n_group] = c.R_R_for(sc.run.mode, n_group)
         q_dd_d = control.desired_acceleration(rel_team, x_it, a_t, R_R, c)
+        hold = False
         if c.safety and sense.proximity:  # the safety layer (ours): nothing near, no effect
-            push = control.safety_acceleration(sense.proximity, sense.theta, own_vel, c, rp)
-            if push is not None:
-                q_dd_d = (q_dd_d[0] + push[0], q_dd_d[1] + push[1])
+            safe = control.safety_acceleration(sense.proximity, sense.theta, own_vel, rel_team, x_it, q_dd_d, c, rp)
+            if safe is not None:
+                q_dd_d, hold = (safe[0], safe[1]), safe[2]
         if c.desired_velocity == "integrated":
             base = own_vel if self.q_d_d is None else self.q_d_d
         else:
@@ -124,7 +125,7 @@ class Brain:
         self.q_d_d = q_d_d
         # control.torques with the coefficients computed above
         u1, u2, info = control._torques_a(sense.v, sense.phi, q_d_d, q_dd_d, c, rp, a, ct, st,
-                                          self._turn_side)
+                                          self._turn_side, hold)
         self._turn_side = info["turn_side"]
         if not (math.isfinite(u1) and math.isfinite(u2)):
             self.nonfinite_commands += 1

@@ -99,26 +99,45 @@ def desired_acceleration(
     return ax, ay
 
 
-def safety_acceleration(proximity, theta: float, own_vel, c: ControlParams, r: RobotParams):
-    """The safety layer (ours, issue 14): an acceleration away from what the proximity sensor
-    sees, or None when no return is within control.safety_clearance_m of the own footprint
+def safety_acceleration(proximity, theta: float, own_vel, rel_team, x_it, q_dd_d,
+                        c: ControlParams, r: RobotParams):
+    """The safety layer (ours, issue 14): q_dd_d of the group law corrected for what the
+    proximity sensor sees, as (ax, ay, hold); None when no return is near enough to matter
     (then the caller leaves q_dd_d untouched: the paper's law, bit for bit).
 
     proximity: (range, bearing) returns relative to the own centre (inertial axes, as
-    Sense.proximity). For a return at p, c = its signed distance to the own footprint (an
-    L x robot.width_m rectangle along theta), n the unit vector from the footprint's
-    nearest point to p and w = 1 - c / d_s > 0; the return adds
-        -k_s w n                      (push away, k_s = safety_gain)
-        -k_b w max(0, v . n) n        (brake the own velocity towards it, k_b = safety_brake).
+    Sense.proximity); rel_team: the teammate filters' relative states [x, x_dot, y, y_dot]
+    (Estimate rows); x_it: the target filter's relative state or None. For a return at p:
+
+    * c: its distance to the own footprint (an L x robot.width_m rectangle along theta), n
+      the unit vector from the footprint's nearest point to p;
+    * v_c, the closing speed along n: the relative velocity of the body whose estimated
+      centre lies within a car's half-diagonal + safety_gate_m of p (the target's: r_t +
+      safety_gate_m), v_c = -(x_dot, y_dot) . n; a return that matches no estimate (a
+      teammate not heard on the radio) is taken as a body at rest, v_c = q_dot_own . n;
+    * m = c - d_0 - s(v_c), s = v_c t_r + v_c^2 / (2 a_b) for v_c > 0 (the stopping distance),
+      d_0 = safety_min_clearance_m; the return acts while m < d_s = safety_clearance_m, with
+      weight w = min(2, 1 - m / d_s);
+    * it removes min(1, w) of the law's component towards the return (q_dd_d . n > 0) and
+      adds -(k_s w + k_b w max(0, v_c)) n (k_s = safety_gain, k_b = safety_brake);
+    * hold: some return has m < 0 while the own velocity approaches it; a robot turning
+      round at full lock (forward_only) then brakes instead of driving on at turn_speed.
     """
-    d_s = c.safety_clearance_m
+    d0, band, a_b, t_r = c.safety_min_clearance_m, c.safety_clearance_m, c.safety_decel, c.safety_reaction_s
     hl, hw = r.d, 0.5 * r.width_m
+    half_diag = math.hypot(hl, hw)
     ct, st = math.cos(theta), math.sin(theta)
-    ax = ay = 0.0
-    hit = False
+    # no return beyond `reach` of the own footprint can act: a closing speed of at most the own
+    # speed + 3 m/s (a teammate at top speed)
+    vmax = math.hypot(own_vel[0], own_vel[1]) + 3.0
+    reach = d0 + band + vmax * t_r + vmax * vmax / (2.0 * a_b)
+    gate_r2 = (half_diag + c.safety_gate_m) ** 2
+    gate_t2 = (0.5 + c.safety_gate_m) ** 2
+    ax, ay = q_dd_d
+    hit = hold = False
     for rho, psi in proximity:
-        if rho - hl - hw >= d_s and rho >= d_s + math.hypot(hl, hw):
-            continue  # farther than d_s from any point of the own footprint
+        if rho - hl - hw >= reach and rho >= reach + half_diag:
+            continue  # farther than `reach` from any point of the own footprint
         px, py = rho * math.cos(psi), rho * math.sin(psi)
         u = px * ct + py * st  # the return in body axes
         v = py * ct - px * st
@@ -130,19 +149,45 @@ def safety_acceleration(proximity, theta: float, own_vel, c: ControlParams, r: R
         else:  # inside the own footprint (noise): push along the line from the centre
             gu, gv = u, v
             clearance = max(eu, ev)
-        if clearance >= d_s:
-            continue
         g = math.hypot(gu, gv)
         if g == 0.0:
             continue
         nx, ny = (gu * ct - gv * st) / g, (gu * st + gv * ct) / g  # back to inertial axes
-        w = 1.0 - clearance / d_s
-        vn = own_vel[0] * nx + own_vel[1] * ny
-        a = c.safety_gain * w + (c.safety_brake * w * vn if vn > 0.0 else 0.0)
+        # the closing speed: the largest of the estimated bodies within the gate (the
+        # conservative match when several are near), else a body at rest
+        own_n = own_vel[0] * nx + own_vel[1] * ny
+        vc = None
+        for row in rel_team:
+            dx, dy = row[0] - px, row[2] - py
+            if dx * dx + dy * dy < gate_r2:
+                vj = -(row[1] * nx + row[3] * ny)
+                vc = vj if vc is None or vj > vc else vc
+        if x_it is not None:
+            dx, dy = x_it[0] - px, x_it[2] - py
+            if dx * dx + dy * dy < gate_t2:
+                vj = -(x_it[1] * nx + x_it[3] * ny)
+                vc = vj if vc is None or vj > vc else vc
+        if vc is None:
+            vc = own_n
+        m = clearance - d0 - (vc * t_r + vc * vc / (2.0 * a_b) if vc > 0.0 else 0.0)
+        if m >= 2.0 * band:
+            continue
+        an = ax * nx + ay * ny
+        if an > 0.0:  # the law's acceleration towards the body: removed from m = 2 d_s to d_s
+            f = min(1.0, 2.0 - m / band)
+            ax -= f * an * nx
+            ay -= f * an * ny
+            hit = True
+        if m >= band:
+            continue
+        w = min(2.0, 1.0 - m / band)
+        a = c.safety_gain * w + (c.safety_brake * w * vc if vc > 0.0 else 0.0)
         ax -= a * nx
         ay -= a * ny
         hit = True
-    return (ax, ay) if hit else None
+        if m < 0.0 and own_n > 0.0:
+            hold = True
+    return (ax, ay, hold) if hit else None
 
 
 def torques(
@@ -166,9 +211,10 @@ def torques(
 
 
 def _torques_a(v, phi, q_d_d, q_dd_d, c: ControlParams, r: RobotParams, a, ct: float, st: float,
-               turn_side: float = 0.0):
+               turn_side: float = 0.0, hold: bool = False):
     """`torques` given a = (a1..a7) at (theta, Phi) (model._coefficients_cs) and
     ct, st = cos, sin theta: the brain shares them with its own velocity (Eqs 4-5).
+    hold: the safety layer's hold (a robot turning round brakes instead).
     turn_side: +1/-1, the side of the
     full lock chosen when the reference went behind (info["turn_side"] of the previous tick,
     0 = choose now from the sign of a9): kept while it stays behind, so that a reference
@@ -212,7 +258,7 @@ def _torques_a(v, phi, q_d_d, q_dd_d, c: ControlParams, r: RobotParams, a, ct: f
         # around standstill), brake to a stop and wait. Otherwise brake instead of reversing.
         if behind:
             fast = a9 * a9 + a10 * a10 > c.turn_threshold * c.turn_threshold
-            v_dot = ((c.turn_speed if fast else 0.0) - v) / c.brake_time_s
+            v_dot = ((c.turn_speed if fast and not hold else 0.0) - v) / c.brake_time_s
         else:
             v_dot = max(v_dot, -v / c.brake_time_s)
     tau2 = r.m * (v_dot * a6 + tau1_eff * v * a7)  # Eq 15 (= Eq 26 for the paper law)

@@ -40,7 +40,7 @@ interpretation ledger). Derived quantities are properties, never stored defaults
 | r_t        | target.radius_m       | target footprint radius (disc)            | m         | ours (bodies) |
 | -          | contact.response      | stop (inelastic halt at first touch) / none | -       | ours (bodies) |
 | R_p        | sensors.proximity_radius_m | proximity sensor range                | m         | ours (bodies) |
-| d_s, k_s, k_b | control.safety_*   | safety layer clearance, push, brake       | m, m/s^2, 1/s | ours (bodies) |
+| d_0, d_s, a_b, t_r, k_s, k_b | control.safety_* | safety layer: kept clearance, band, assumed deceleration, reaction time, push, brake | m, m, m/s^2, s, m/s^2, 1/s | ours (bodies) |
 """
 
 from __future__ import annotations
@@ -137,9 +137,13 @@ class ControlParams:
     turn_speed: float = 0.5  # m/s: forward speed while turning round at full lock
     # safety layer (ours, issue 14): keeps a clearance from what the proximity sensor sees
     safety: bool = True  # false: no safety layer (the paper's controller)
-    safety_clearance_m: float = 1.0  # d_s, m: acts on a return whose distance to the own footprint is below d_s
-    safety_gain: float = 4.0  # k_s, m/s^2: push away at k_s (1 - c / d_s) per return, c its clearance
-    safety_brake: float = 2.0  # k_b, 1/s: and brake the own velocity towards it at k_b (1 - c / d_s)
+    safety_min_clearance_m: float = 0.5  # d_0, m: the clearance the layer keeps to every body it sees
+    safety_clearance_m: float = 0.3  # d_s, m: acts within d_0 + stopping distance + d_s of a return
+    safety_decel: float = 0.7  # a_b, m/s^2: deceleration assumed in the stopping distance (tau2_max / m = 1)
+    safety_reaction_s: float = 1.0  # t_r, s: reaction time in the stopping distance v_c t_r + v_c^2 / (2 a_b)
+    safety_gate_m: float = 0.7  # m: a return within a car's half-diagonal + this of a teammate's estimated centre (the target's: r_t + this) takes that body's estimated velocity
+    safety_gain: float = 1.5  # k_s, m/s^2: push away at k_s w per return, w = 1 - m / d_s in [0, 2]
+    safety_brake: float = 2.0  # k_b, 1/s: and brake the closing speed v_c at k_b w v_c
 
     def R_R_for(self, mode: str, n_robots: int) -> float:  # noqa: N802
         """Robot-robot equilibrium distance for `mode` with `n_robots` in the group."""

@@ -139,7 +139,7 @@ POSITIVE = (
     "control.k_phi", "control.R_t", "control.R_R", "control.cover_factor",
     "control.hunt_slack", "control.horizon_s", "control.brake_time_s",
     "control.spring_accel_max", "control.spring_bound_radius", "control.spring_guard_m",
-    "control.safety_clearance_m",
+    "control.safety_clearance_m", "control.safety_decel",
     "estimator.teammate_timeout_s",
     "radio.max_range_m",
 )  # fmt: skip
@@ -152,6 +152,7 @@ NON_NEGATIVE = (
     "estimator.teammate_accel_noise",
     "radio.loss", "radio.delay_ticks",
     "target.radius_m", "sensors.proximity_radius_m", "control.safety_gain", "control.safety_brake",
+    "control.safety_min_clearance_m", "control.safety_reaction_s", "control.safety_gate_m",
     "contact.release_m",
     "initial.spawn_heading_spread_deg", "initial.spawn_min_separation",
 )  # fmt: skip

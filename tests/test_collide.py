@@ -192,10 +192,11 @@ def test_the_stop_keeps_three_bodies_apart():
 
 
 def test_the_stop_settles_bodies_that_push_each_other_back_in_turn():
-    """Cover with 8 robots, seed 13: at t = 5.05 s robot 0 touches robots 4 and 7 at once;
-    moving it back for one pair pushed it into the other, round after round (before the
-    fix the last round left 0 and 7 overlapping by 0.2 m). No footprint overlaps at any tick."""
-    log = run(load_scenario("cover", robots=8, seed=13, duration=6.0))
+    """Cover with 8 robots, seed 13, no safety layer: robot 0 touches robot 7 at t = 2.65 s,
+    then robot 4 at 4.45 s while 7 still holds it, and moving it back for one pair pushes it
+    into the other (a second round of the response, seen at 4.45-5.0 s; before the fix the
+    last round left two bodies overlapping by 0.2 m). No footprint overlaps at any tick."""
+    log = run(load_scenario("cover", robots=8, seed=13, duration=6.0, sets=["control.safety=false"]))
     s = summarize(log)
     assert [c["bodies"] for c in s["collisions"]] == [[0, 7], [0, 4]], s["collisions"]
     assert s["min_clearance_m"] >= 0.0, s["min_clearance_m"]
@@ -244,16 +245,63 @@ def test_proximity_noise_has_the_documented_sigma():
 # ------------------------------------------------------------------------------ safety layer
 
 
-def test_safety_acceleration_is_none_unless_a_return_is_within_the_clearance():
+def _stopping(vc, c):
+    return vc * c.safety_reaction_s + vc * vc / (2.0 * c.safety_decel)
+
+
+def test_safety_acceleration_is_none_unless_a_return_is_within_its_stopping_envelope():
+    """Closed forms of control.safety_acceleration for returns straight ahead (theta = 0),
+    own velocity 1 m/s along +x, nothing on the radio: a body at rest, v_c = 1 m/s."""
     c, r = ControlParams(), RobotParams()
-    d_s = c.safety_clearance_m
-    # a return straight ahead, just beyond d_s from the front face; one abeam beyond d_s
-    far = ((r.d + d_s + 0.01, 0.0), (0.5 * r.width_m + d_s + 0.01, math.pi / 2))
-    assert control.safety_acceleration(far, 0.0, (1.0, 0.0), c, r) is None
-    near = ((r.d + 0.5 * d_s, 0.0),)  # half the clearance ahead, closing at 1 m/s
-    ax, ay = control.safety_acceleration(near, 0.0, (1.0, 0.0), c, r)
+    d0, d_s = c.safety_min_clearance_m, c.safety_clearance_m
+    reach = d0 + _stopping(1.0, c) + 2.0 * d_s  # the envelope ahead of the front face
+    far = ((r.d + reach + 0.01, 0.0), (0.5 * r.width_m + d0 + 2.0 * d_s + 0.01, math.pi / 2))  # ahead; abeam, not closing
+    assert control.safety_acceleration(far, 0.0, (1.0, 0.0), [], None, (2.0, 1.0), c, r) is None
+    # m = 1.5 d_s, the outer band: half the law's +x component removed, nothing else
+    outer = ((r.d + reach - 0.5 * d_s, 0.0),)
+    ax, ay, hold = control.safety_acceleration(outer, 0.0, (1.0, 0.0), [], None, (2.0, 1.0), c, r)
+    assert (ax, ay, hold) == (pytest.approx(1.0, abs=EXACT), pytest.approx(1.0, abs=EXACT), False)
+    # the law pulling away from the body: the outer band leaves it alone
+    assert control.safety_acceleration(outer, 0.0, (1.0, 0.0), [], None, (-2.0, 1.0), c, r) is None
+    # m = d_s / 2, the inner band: w = 1/2; the law's +x component removed; the push and
+    # the brake on v_c = 1 m/s; the y component untouched; no hold (m > 0)
+    near = ((r.d + reach - 1.5 * d_s, 0.0),)
+    ax, ay, hold = control.safety_acceleration(near, 0.0, (1.0, 0.0), [], None, (2.0, 1.0), c, r)
     assert ax == pytest.approx(-(c.safety_gain * 0.5 + c.safety_brake * 0.5 * 1.0), abs=EXACT)
-    assert ay == pytest.approx(0.0, abs=EXACT)
+    assert ay == pytest.approx(1.0, abs=EXACT)
+    assert not hold
+
+
+def test_safety_acceleration_takes_the_closing_speed_of_the_body_it_matches():
+    """A return 0.2 m inside d_0 + d_s: a teammate estimated there and moving with the own
+    robot (relative velocity 0) gets the gentle push of a body at rest relative to us; the
+    same return unmatched is a body at rest in the world, closing at the own 1 m/s: full
+    weight (w = 2), the law's approach removed, and hold; a teammate closing at 0.5 m/s
+    relative in between; the target filter matches the same way."""
+    c, r = ControlParams(), RobotParams()
+    d0, d_s = c.safety_min_clearance_m, c.safety_clearance_m
+    clear = d0 + d_s - 0.2
+    ret = ((r.d + clear, 0.0),)
+    centre = r.d + clear + 1.0  # the teammate's estimated centre, 1 m beyond its nearest point
+    law = (2.0, 0.0)
+    with_us = [[centre, 0.0, 0.0, 0.0]]
+    ax, ay, hold = control.safety_acceleration(ret, 0.0, (1.0, 0.0), with_us, None, law, c, r)
+    w = 1.0 - (clear - d0) / d_s
+    assert ax == pytest.approx(-c.safety_gain * w, abs=EXACT) and ay == 0.0 and not hold
+    ax, _, hold = control.safety_acceleration(ret, 0.0, (1.0, 0.0), [], None, law, c, r)
+    assert ax == pytest.approx(-(c.safety_gain * 2.0 + c.safety_brake * 2.0 * 1.0), abs=EXACT) and hold
+    closing = [[centre, -0.5, 0.0, 0.0]]
+    m = clear - d0 - _stopping(0.5, c)
+    w = min(2.0, 1.0 - m / d_s)
+    ax, _, _ = control.safety_acceleration(ret, 0.0, (1.0, 0.0), closing, None, law, c, r)
+    assert ax == pytest.approx(2.0 - min(1.0, 2.0 - m / d_s) * 2.0 - (c.safety_gain * w + c.safety_brake * w * 0.5),
+                               abs=EXACT)
+    # beyond the gate the teammate does not match: the body is at rest again
+    gone = [[centre + RobotParams().width_m + c.safety_gate_m + 1.0, 0.0, 0.0, 0.0]]
+    assert control.safety_acceleration(ret, 0.0, (1.0, 0.0), gone, None, law, c, r)[2]
+    target = [r.d + clear + 0.5, 0.0, 0.0, 0.0]  # the target disc's centre, r_t beyond the return
+    ax_t, _, hold = control.safety_acceleration(ret, 0.0, (1.0, 0.0), [], target, law, c, r)
+    assert ax_t == pytest.approx(-c.safety_gain * (1.0 - (clear - d0) / d_s), abs=EXACT) and not hold
 
 
 def _sense(proximity):
@@ -270,7 +318,7 @@ def _command(sc, proximity):
 
 def test_safety_layer_has_no_effect_when_nothing_is_near():
     on, off = Scenario(), Scenario(control=ControlParams(safety=False))
-    far = ((3.9, 0.2), (3.0, -2.5))  # seen, but beyond the clearance of 1 m from the footprint
+    far = ((3.9, 0.2), (3.0, -2.5))  # seen, but outside the stopping envelope (ahead) or opening (behind)
     assert _command(on, far) == _command(off, far) == _command(on, ())
     near = ((1.3, 0.0),)  # 0.3 m ahead of the front face
     assert _command(on, near) != _command(off, near)
@@ -278,11 +326,17 @@ def test_safety_layer_has_no_effect_when_nothing_is_near():
 
 
 def test_safety_on_and_off_give_the_same_hunt_when_nothing_comes_near():
-    """The default hunt (seed 1, min clearance 2.7 m): safety on and off bit for bit equal."""
-    a = run(load_scenario("hunt", duration=20.0))
-    b = run(load_scenario("hunt", sets=["control.safety=false"], duration=20.0))
+    """Near is where a body could be reached before stopping: in the hunt of seed 2 bodies
+    come within 1.4 m of each other but never close fast, so safety on and off are bit for
+    bit equal; in the hunt of seed 1 robots leave the spawn box closing on each other and the
+    layer acts (t = 0.7 s), though no body comes nearer than 2.7 m."""
+    a = run(load_scenario("hunt", seed=2, duration=20.0))
+    b = run(load_scenario("hunt", seed=2, sets=["control.safety=false"], duration=20.0))
     assert np.array_equal(a.robots, b.robots) and np.array_equal(a.u, b.u)
-    assert summarize(a)["min_clearance_m"] > 2.0
+    assert 1.0 < summarize(a)["min_clearance_m"] < 2.0
+    a = run(load_scenario("hunt", seed=1, duration=2.0))
+    b = run(load_scenario("hunt", seed=1, sets=["control.safety=false"], duration=2.0))
+    assert not np.array_equal(a.u, b.u) and summarize(a)["min_clearance_m"] > 2.0
 
 
 # ------------------------------------------------------------------------------ protocol

@@ -7,7 +7,7 @@ import math
 import tomllib
 
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from agent.params import (
@@ -154,6 +154,7 @@ def scenarios(draw):
     )
 
 
+@settings(deadline=None)  # a property of values, not of time: the default 200 ms failed under load
 @given(scenarios())
 def test_round_trip_property(s):
     assert scenario_from_dict(scenario_to_dict(s)) == s
