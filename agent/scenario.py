@@ -214,6 +214,13 @@ def _validate(s: Scenario) -> None:
     _check(w0 >= 0, f"run.window_s[0] must be >= 0, got {w0!r}")
     _check(w0 < w1, f"run.window_s must have start < end, got {list(run.window_s)!r}")
 
+    ctl = s.control
+    _check(
+        ctl.R_R is None or ctl.spacing == "fixed",
+        f"control.R_R = {ctl.R_R!r} has no effect with control.spacing = \"{ctl.spacing}\" (R_R is derived"
+        f" from the group size there); set control.spacing = \"fixed\" to use it, or R_R = \"none\"",
+    )
+
     init = s.initial
     for axis, half in zip("xy", init.spawn_half_extent, strict=True):
         _check(half >= 0, f"initial.spawn_half_extent ({axis}) must be >= 0, got {half!r}")

@@ -144,9 +144,10 @@ def scenarios(draw):
             window_s=(w0, w0 + draw(positive)),
         ),
         robot=RobotParams(I=draw(st.none() | positive), steering_stop=draw(st.booleans())),
-        control=ControlParams(
-            R_R=draw(st.none() | positive), spacing=draw(st.sampled_from(["fixed", "by_count"]))
-        ),
+        # an explicit R_R only with spacing = "fixed" (by_count derives it: refused otherwise)
+        control=(lambda spacing: ControlParams(
+            R_R=draw(st.none() | positive) if spacing == "fixed" else None, spacing=spacing
+        ))(draw(st.sampled_from(["fixed", "by_count"]))),
         # a robot exactly on the target (the origin) is refused by validation
         initial=InitialParams(robots=tuple(draw(st.lists(pose.filter(lambda p: (p[0], p[1]) != (0.0, 0.0)),
                                                         max_size=n)))),
@@ -198,6 +199,7 @@ def test_optional_field_accepts_a_number():
         ({"run": {"duration_s": math.nan}}, "run.duration_s must be finite, got nan"),
         ({"control": {"R_R": "big"}}, "control.R_R must be float or \"none\", got str 'big'"),
         ({"control": {"R_R": math.inf}}, "control.R_R must be finite, got inf"),
+        ({"control": {"R_R": 3.3}}, "control.R_R = 3.3 has no effect with control.spacing = \"by_count\""),
         ({"run": {"dt_s": -0.1}}, "run.dt_s must be > 0, got -0.1"),
         ({"run": {"duration_s": 0}}, "run.duration_s must be > 0, got 0.0"),
         ({"run": {"robots": 0}}, "run.robots must be >= 1, got 0"),
