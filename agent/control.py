@@ -127,17 +127,11 @@ def safety_acceleration(proximity, theta: float, own_vel, rel_team, x_it, q_dd_d
     hl, hw = r.d, 0.5 * r.width_m
     half_diag = math.hypot(hl, hw)
     ct, st = math.cos(theta), math.sin(theta)
-    # no return beyond `reach` of the own footprint can act: a closing speed of at most the own
-    # speed + 3 m/s (a teammate at top speed)
-    vmax = math.hypot(own_vel[0], own_vel[1]) + 3.0
-    reach = d0 + band + vmax * t_r + vmax * vmax / (2.0 * a_b)
     gate_r2 = (half_diag + c.safety_gate_m) ** 2
     gate_t2 = (0.5 + c.safety_gate_m) ** 2
     ax, ay = q_dd_d
     hit = hold = False
-    for rho, psi in proximity:
-        if rho - hl - hw >= reach and rho >= reach + half_diag:
-            continue  # farther than `reach` from any point of the own footprint
+    for rho, psi in proximity:  # every return (how far one can act depends on its v_c)
         px, py = rho * math.cos(psi), rho * math.sin(psi)
         u = px * ct + py * st  # the return in body axes
         v = py * ct - px * st
