@@ -12,13 +12,19 @@ JSON texts. Every accepted input must re-encode to a message that decodes to its
 
 Each test counts the distinct inputs it fed and checks its share of the >= 100 000 total
 (MIN_INPUTS); hypothesis runs derandomized, so the counts and the inputs are the same on
-every run.
+every run. Drawing nested values is what hypothesis spends its time on (~20-40 ms per
+example of `values` or `mutated_wire`, more than decoding them), so each hypothesis example
+also seeds a plain `random.Random` that draws more inputs of the same kinds (`cheap_value`,
+`cheap_mutated`: the same leaves, nesting, mutations and SPECIAL values; each well under a
+millisecond); hypothesis still draws an input of its own in every example.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import random
+import struct
 
 import msgpack
 import numpy as np
@@ -45,6 +51,10 @@ TOTAL_INPUTS = 100_000
 MUTANTS_PER_EXAMPLE = 40  # byte-level mutants of one valid encoding per hypothesis example
 STRUCTURED_PER_EXAMPLE = 50  # numpy-drawn field mutants per drawn mutated message (cheap; hypothesis draws are not)
 JSON_MUTANTS_PER_EXAMPLE = 2
+# cheaply drawn inputs beside each hypothesis example's own (see the module docstring)
+CHEAP_MSGPACK_PER_EXAMPLE = 4  # values and envelopes: an example feeds 2 + 2 x 4 inputs
+CHEAP_JSON_PER_EXAMPLE = 4  # values or mutated messages as JSON, each with its byte mutants
+CHEAP_SCENARIO_PER_EXAMPLE = 4  # mutated scenarios
 FUZZ_SEED = 20260606  # seed of the numpy generator of the byte-level mutants
 HUGE = P.MAX_ITEMS + 1  # a list longer than the protocol accepts
 
@@ -134,7 +144,8 @@ values = st.recursive(
     lambda inner: st.lists(inner, max_size=8) | st.dictionaries(st.text(max_size=12), inner, max_size=6),
     max_leaves=24,
 )
-schema_names = st.sampled_from([P.schema_name(t) for t in TYPES] + ["hunt.Nope", "hunt.", "Sense", ""])
+SCHEMA_NAMES = [P.schema_name(t) for t in TYPES] + ["hunt.Nope", "hunt.", "Sense", ""]
+schema_names = st.sampled_from(SCHEMA_NAMES)
 
 
 def _paths(value, prefix=()):
@@ -197,6 +208,176 @@ def mutated_wire(draw):
     return d
 
 
+# ---------------------------------------------------------------- the same kinds of input, drawn cheaply
+
+_INT_EDGES = [0, 1, -1, 127, 128, 255, 256, -32, -33, -128, -129, 2**15, 2**16, -(2**15) - 1, 2**31 - 1, 2**31,
+              -(2**31), -(2**31) - 1, 2**32, 2**53 + 1, 2**63 - 1, 2**63, -(2**63), 2**64 - 1]
+_FLOAT_EDGES = [0.0, -0.0, math.nan, -math.nan, math.inf, -math.inf, 5e-324, -5e-324, 2.2250738585072014e-308,
+                1.7976931348623157e308, -1.7976931348623157e308, 1e9, 1e9 + 1.0, -1e9 - 1.0, 1e300, 0.5, 1.0]
+# code point bands of cheap_text: ASCII (controls included), two-byte, the rest of the BMP, astral planes
+_TEXT_BANDS = [(0x00, 0x80), (0x80, 0x800), (0x800, 0x10000), (0x10000, 0x110000)]
+
+
+def cheap_rng(seed: int) -> random.Random:
+    """The generator of the cheap draws below, seeded by a hypothesis-drawn int (Python's
+    Mersenne Twister: a scalar draw costs ~0.1 us, numpy's Generator ~2 us)."""
+    return random.Random(FUZZ_SEED * 2**32 + seed)
+
+
+def cheap_text(r: random.Random, max_size: int = 12) -> str:
+    """A string of up to max_size code points from every plane (no lone surrogates: those
+    are not UTF-8, as in st.text())."""
+    out = []
+    for _ in range(r.randrange(max_size + 1)):
+        lo, hi = _TEXT_BANDS[r.randrange(4)]
+        cp = r.randrange(lo, hi)
+        out.append(chr(cp - 0x800 if 0xD800 <= cp < 0xE000 else cp))
+    return "".join(out)
+
+
+def cheap_leaf(r: random.Random):
+    """One leaf of `values`: None, a bool, an int of any 64-bit range, a float of any bit
+    pattern, text, bytes or a SPECIAL value."""
+    kind = r.randrange(7)
+    if kind == 0:
+        return None
+    if kind == 1:
+        return r.random() < 0.5
+    if kind == 2:
+        c = r.randrange(3)
+        if c == 0:
+            return r.randrange(-300, 301)
+        if c == 1:
+            return _INT_EDGES[r.randrange(len(_INT_EDGES))]
+        bits = r.getrandbits(64)
+        return bits - 2**63 if r.random() < 0.5 else bits  # int64 or uint64
+    if kind == 3:
+        c = r.randrange(3)
+        if c == 0:
+            return r.gauss(0.0, 1.0) * 10.0 ** r.randrange(-6, 12)
+        if c == 1:
+            return _FLOAT_EDGES[r.randrange(len(_FLOAT_EDGES))]
+        return struct.unpack("<d", r.randbytes(8))[0]  # NaN payloads, subnormals, infinities
+    if kind == 4:
+        return cheap_text(r)
+    if kind == 5:
+        return r.randbytes(r.randrange(13))
+    return SPECIAL[r.randrange(len(SPECIAL))]
+
+
+def cheap_key(r: random.Random, only_str: bool = False):
+    """A map key: text as in `values`, one time in ten an int or bytes (decode wants str keys)."""
+    c = 2 if only_str else r.randrange(20)
+    if c == 0:
+        return r.randrange(-5, 6)
+    if c == 1:
+        return r.randbytes(r.randrange(5))
+    return cheap_text(r)
+
+
+def cheap_value(r: random.Random, max_leaves: int = 24, str_keys: bool = False):
+    """A value of `values`' shape: leaves, lists of up to 8 and maps of up to 6 items,
+    nested, at most max_leaves leaves; `str_keys`: only text keys (JSON's, as in `values`)."""
+    budget = [max_leaves]
+
+    def draw(depth: int):
+        if budget[0] <= 1 or depth > 6 or r.random() < 0.45:
+            budget[0] -= 1
+            return cheap_leaf(r)
+        if r.random() < 0.5:
+            out = []
+            for _ in range(r.randrange(9)):
+                if budget[0] <= 0:
+                    break
+                out.append(draw(depth + 1))
+            return out
+        out = {}
+        for _ in range(r.randrange(7)):
+            if budget[0] <= 0:
+                break
+            out[cheap_key(r, str_keys)] = draw(depth + 1)
+        return out
+
+    return draw(0)
+
+
+def cheap_mutated(r: random.Random, d: dict, duplicate: bool = True, str_keys: bool = False) -> dict | object:
+    """`mutated_wire`'s mutations of the map d: 1-3 of replace (twice as likely), delete,
+    extra field and (`duplicate`) duplicate: a list one item longer, a map with an unknown
+    key; the values cheap_value's. `duplicate=False` is `mutated_scenario`'s set."""
+    ops = ["replace", "replace", "delete", "extra"] + (["duplicate"] if duplicate else [])
+    for _ in range(r.randrange(1, 4)):
+        paths = _paths(d)
+        path = paths[r.randrange(1, len(paths))] if len(paths) > 1 else paths[0]
+        op = ops[r.randrange(len(ops))]
+        if op == "replace" or not path:
+            d = _replace(d, path, cheap_value(r, str_keys=str_keys))
+        elif op == "delete":
+            d = _delete(d, path)
+        elif op == "extra":
+            d = {**d, cheap_text(r, 8): cheap_value(r, str_keys=str_keys)}
+        else:
+            parent = d
+            for p in path[:-1]:
+                parent = parent[p]
+            if isinstance(parent, list):
+                d = _replace(d, path[:-1], parent + [parent[path[-1]]])
+            else:
+                d = _replace(d, path[:-1], {**parent, "zz": parent[path[-1]]})
+        if not isinstance(d, dict):
+            break
+    return d
+
+
+_VALID_WIRES = [wire(m) for m in VALID]
+
+
+def cheap_mutated_wire(r: random.Random, str_keys: bool = False) -> dict | object:
+    """`mutated_wire`, drawn cheaply: a valid message's wire map with 1-3 mutations."""
+    return cheap_mutated(r, _VALID_WIRES[r.randrange(len(_VALID_WIRES))], str_keys=str_keys)
+
+
+def test_cheap_draws_cover_the_kinds_hypothesis_draws():
+    """The cheap generators are not a narrower fuzz: in 2 000 values every leaf kind, both
+    containers, non-str keys, nesting and every SPECIAL value come up, and in 1 000 mutated
+    messages every message type, also ones that still decode."""
+    rng = cheap_rng(0)
+    kinds, depth, specials, non_str_keys = set(), 0, set(), 0
+    special_ids = {id(x): i for i, x in enumerate(SPECIAL)}
+
+    def walk(v, level):
+        nonlocal depth, non_str_keys
+        depth = max(depth, level)
+        kinds.add(type(v).__name__)
+        if id(v) in special_ids:
+            specials.add(special_ids[id(v)])
+        if isinstance(v, dict):
+            non_str_keys += sum(not isinstance(k, str) for k in v)
+            for x in v.values():
+                walk(x, level + 1)
+        elif isinstance(v, list) and len(v) <= 8:  # not into SPECIAL's 4097-item lists
+            for x in v:
+                walk(x, level + 1)
+
+    for _ in range(2000):
+        walk(cheap_value(rng), 0)
+    assert kinds >= {"NoneType", "bool", "int", "float", "str", "bytes", "list", "dict", "ExtType", "Timestamp"}, kinds
+    assert depth >= 4 and non_str_keys > 0 and specials == set(range(len(SPECIAL))), (depth, non_str_keys, specials)
+    texts = "".join(cheap_text(rng) for _ in range(500))
+    assert max(map(ord, texts)) > 0xFFFF and min(map(ord, texts)) < 0x20
+    schemas, decoded = set(), set()
+    for _ in range(1000):
+        d = cheap_mutated_wire(rng)
+        if isinstance(d, dict) and isinstance(d.get("schema"), str):
+            schemas.add(d["schema"])
+        try:
+            decoded.add(type(P.decode(pack(d))[0]))
+        except P.ProtocolError:
+            pass
+    assert {P.schema_name(t) for t in TYPES} <= schemas, schemas
+    assert len(decoded) >= len(TYPES) // 2, decoded  # mutants near enough to valid to decode
+
+
 # ---------------------------------------------------------------- protocol.decode
 
 
@@ -220,14 +401,22 @@ def test_random_bytes_raise_only_protocol_error():
 @pytest.mark.slow
 def test_msgpack_of_any_shape_raises_only_protocol_error():
     n = [0]
+    per_example = 2 + 2 * CHEAP_MSGPACK_PER_EXAMPLE
 
-    @fuzz_settings(MIN_INPUTS["msgpack"] // 2)
-    @given(values, schema_names, st.dictionaries(st.text(max_size=12), values, max_size=8))
-    def check(value, schema, fields):
+    def envelope(schema, fields) -> dict:  # a right-looking envelope around fields of any shape
+        return {"schema": schema, "version": P.SCHEMA_VERSION, "seq": 0, "stamp_ns": 0, **fields}
+
+    @fuzz_settings(-(-MIN_INPUTS["msgpack"] // per_example))  # rounded up
+    @given(values, schema_names, st.dictionaries(st.text(max_size=12), values, max_size=8), st.integers(0, 2**32 - 1))
+    def check(value, schema, fields, seed):
         decode_everywhere(pack(value))  # any msgpack value
-        # a right-looking envelope around fields of any shape
-        decode_everywhere(pack({"schema": schema, "version": P.SCHEMA_VERSION, "seq": 0, "stamp_ns": 0, **fields}))
-        n[0] += 2
+        decode_everywhere(pack(envelope(schema, fields)))
+        r = cheap_rng(seed)
+        for _ in range(CHEAP_MSGPACK_PER_EXAMPLE):
+            decode_everywhere(pack(cheap_value(r)))
+            fields = {cheap_key(r): cheap_value(r) for _ in range(r.randrange(9))}
+            decode_everywhere(pack(envelope(SCHEMA_NAMES[r.randrange(len(SCHEMA_NAMES))], fields)))
+        n[0] += per_example
 
     check()
     assert n[0] >= MIN_INPUTS["msgpack"]
@@ -372,16 +561,25 @@ def test_recording_json_raises_only_protocol_error():
                 b'{"source": "\\ud800"}', b"[" * 50_000 + b"]" * 50_000, b'{"u": ' + b"[" * 2_000 + b"]" * 2_000 + b"}",
                 b'{"target": [Infinity, -Infinity, NaN, 1e999]}', b"\xff\xfe\x00"]
 
-    @fuzz_settings(MIN_INPUTS["json"] // (1 + JSON_MUTANTS_PER_EXAMPLE))
-    @given(schema_names, mutated_wire() | values, st.integers(0, 2**32 - 1), st.sampled_from(specials))
-    def check(schema, value, seed, special):
+    per_example = 1 + JSON_MUTANTS_PER_EXAMPLE + CHEAP_JSON_PER_EXAMPLE * JSON_MUTANTS_PER_EXAMPLE
+
+    def text_and_mutants(schema, value, rng) -> None:
         text = _json_text({k: v for k, v in value.items() if k not in P.ENVELOPE} if isinstance(value, dict) else value)
         _from_json(schema, text)
-        rng = np.random.default_rng([FUZZ_SEED, seed])
         for m in _byte_mutants(text or b" ", rng, JSON_MUTANTS_PER_EXAMPLE - 1):
             _from_json(schema, m)
+
+    @fuzz_settings(-(-MIN_INPUTS["json"] // per_example))  # rounded up
+    @given(schema_names, mutated_wire() | values, st.integers(0, 2**32 - 1), st.sampled_from(specials))
+    def check(schema, value, seed, special):
+        rng = np.random.default_rng([FUZZ_SEED, seed])
+        text_and_mutants(schema, value, rng)
         _from_json(schema, special)
-        n[0] += 1 + JSON_MUTANTS_PER_EXAMPLE
+        r = cheap_rng(seed)
+        for _ in range(CHEAP_JSON_PER_EXAMPLE):  # as `mutated_wire() | values`: either, equally likely
+            cheap = cheap_mutated_wire(r, str_keys=True) if r.random() < 0.5 else cheap_value(r, str_keys=True)
+            text_and_mutants(SCHEMA_NAMES[r.randrange(len(SCHEMA_NAMES))], cheap, rng)
+        n[0] += per_example
 
     check()
     for msg in VALID:  # the raw channels hold exactly this JSON: it decodes back to the message
@@ -415,20 +613,26 @@ def test_join_reply_scenarios_raise_only_scenario_error():
     (agent/node.py refuses to join on ScenarioError)."""
     n = [0]
     base = wire(VALID[-1])
+    default = scenario_to_dict(Scenario())
 
-    @fuzz_settings(MIN_INPUTS["scenario"])
-    @given(mutated_scenario())
-    def check(sc):
+    def join(sc) -> None:
+        n[0] += 1
         try:
             reply, _, _ = P.decode(pack({**base, "scenario": sc}), P.JoinReply)
         except P.ProtocolError:
-            n[0] += 1
             return
         try:
             scenario_from_dict(reply.scenario)
         except ScenarioError:
             pass
-        n[0] += 1
+
+    @fuzz_settings(-(-MIN_INPUTS["scenario"] // (1 + CHEAP_SCENARIO_PER_EXAMPLE)))  # rounded up
+    @given(mutated_scenario(), st.integers(0, 2**32 - 1))
+    def check(sc, seed):
+        join(sc)
+        r = cheap_rng(seed)
+        for _ in range(CHEAP_SCENARIO_PER_EXAMPLE):
+            join(cheap_mutated(r, default, duplicate=False, str_keys=True))
 
     check()
     assert n[0] >= MIN_INPUTS["scenario"]
