@@ -143,14 +143,24 @@ def test_at_30_percent_loss_the_group_still_encircles():
         assert s["encirclement_error"] < ENCIRCLEMENT_BAR, (seed, s["encirclement_error"])
 
 
-def _partition_run(seed):
-    sc = load_scenario("hunt", sets=[LAST_40_S, CUT], seed=seed)
-    return sc, run(sc)
+@pytest.fixture(scope="module")
+def partition_run():
+    """seed -> (scenario, log) of the partitioned hunt, run once per seed for the two tests
+    below (the run is deterministic: both see the very run they would have made)."""
+    cache: dict = {}
+
+    def get(seed: int):
+        if seed not in cache:
+            sc = load_scenario("hunt", sets=[LAST_40_S, CUT], seed=seed)
+            cache[seed] = sc, run(sc)
+        return cache[seed]
+
+    return get
 
 
 @pytest.mark.parametrize("seed", SEEDS)
-def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(seed):
-    sc, log = _partition_run(seed)
+def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(partition_run, seed):
+    sc, log = partition_run(seed)
     t = log.t
     filters = np.isfinite(log.est_rel[..., 0]).sum(axis=2)  # (K, N)
     during = (t > PARTITION[0] + 2 * sc.estimator.teammate_timeout_s) & (t < PARTITION[1])
@@ -168,8 +178,8 @@ def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(seed):
 # spring_accel_max (the spring bounded near the ring) and spring_guard_m (a collision guard
 # under the bound). Numbers: docs/RELIABILITY.md.
 @pytest.mark.parametrize("seed", SEEDS)
-def test_after_a_partition_the_group_reforms(seed):
-    _, log = _partition_run(seed)
+def test_after_a_partition_the_group_reforms(partition_run, seed):
+    _, log = partition_run(seed)
     enc = summarize(log)["encirclement_error"]
     assert enc < ENCIRCLEMENT_BAR, enc
 
