@@ -55,6 +55,7 @@ def check_bars(case: str, s: dict) -> None:
     assert events == [(EVENT_T_S, case)], s["membership_events"]
 
 
+@pytest.mark.slow  # a whole 120 s hunt each, as test_sim's hunts
 @pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
 @pytest.mark.parametrize("case", ["leave", "join"])
 def test_group_reforms_in_process(case, seed):

@@ -158,6 +158,7 @@ def partition_run():
     return get
 
 
+@pytest.mark.slow  # a whole 120 s hunt
 @pytest.mark.parametrize("seed", SEEDS)
 def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(partition_run, seed):
     sc, log = partition_run(seed)
@@ -177,6 +178,7 @@ def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(partiti
 # control.group_memory_s (a teammate unheard for a while still counts in N: no R_R jump),
 # spring_accel_max (the spring bounded near the ring) and spring_guard_m (a collision guard
 # under the bound). Numbers: docs/RELIABILITY.md.
+@pytest.mark.slow  # a whole 120 s hunt
 @pytest.mark.parametrize("seed", SEEDS)
 def test_after_a_partition_the_group_reforms(partition_run, seed):
     _, log = partition_run(seed)
@@ -199,6 +201,7 @@ def test_bad_spring_bound_keys_are_refused_by_name(key, value, message):
     assert scenario_from_dict({"control": {"spring_accel_max": "none"}}).control.spring_accel_max is None
 
 
+@pytest.mark.slow  # a whole 120 s hunt
 def test_without_the_spring_bound_and_group_memory_seed_2_does_not_reform():
     """The previous defaults (Eq 100 spring unbounded, group_memory_s = 0) on seed 2: the
     robots thrown out at the re-merge are still 6.7 and 7.1 m from the target on average
