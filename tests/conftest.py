@@ -24,3 +24,46 @@ def run_name(request):
     """A run name unique to this test and process (runs on one router stay apart)."""
     stem = re.sub(r"[^A-Za-z0-9]+", "-", request.node.name).strip("-")[:40]
     return f"{stem}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+# ------------------------------------------------------------------ xdist: grouping and order
+
+
+def _shared_fixtures(item) -> list[str]:
+    """The module- (or wider-) scoped fixtures of the test modules that `item` uses."""
+    info = getattr(item, "_fixtureinfo", None)
+    if info is None:
+        return []
+    out = []
+    for name, defs in info.name2fixturedefs.items():
+        d = defs[-1] if defs else None
+        if d is not None and d.scope != "function" and getattr(d.func, "__module__", "").startswith("tests."):
+            out.append(name)
+    return sorted(out)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(config, items):
+    """Two things for `-n auto --dist loadgroup` (pyproject addopts):
+
+    * tests of one module that share a module-scoped fixture (one recorded run, one lockstep
+      run) get one `xdist_group`: one worker runs them one after the other, so the fixture
+      runs once in the whole session, not once per worker that happens to get one of them;
+    * the `slow` tests (and any group holding one) come first, in collection order, and the
+      quick ones after them: a long test does not start last while the other worker idles.
+    """
+    group_of: dict[str, str] = {}
+    for item in items:
+        if _shared_fixtures(item):
+            group = f"{item.module.__name__}:shared-fixtures"
+            item.add_marker(pytest.mark.xdist_group(group))
+            group_of[item.nodeid] = group
+    slow_groups = {group_of[i.nodeid] for i in items if i.nodeid in group_of and i.get_closest_marker("slow")}
+
+    def quick(item) -> bool:
+        group = group_of.get(item.nodeid)
+        if group is not None:
+            return group not in slow_groups
+        return item.get_closest_marker("slow") is None
+
+    items.sort(key=quick)  # stable: collection order within each class
