@@ -32,6 +32,10 @@ been decoded and counted: world.rejected == garbage on actuate + malformed join
 requests; agent i.rejected == garbage on its sense key + garbage on the clock. (Measured
 exception: on an overloaded machine zenoh loses a few hundredths of a percent of the flood
 on its way to an agent, so the agents' counts are held to TRANSPORT_LOSS_MAX below exact.)
+
+A soak (~20 s of CPU on 2 cores): in the CI group (`pytest -m integration -n 0`, run by
+`.ci/run`), not in the README's default command, which keeps the smaller garbage test of
+tests/test_runtime.py (3 000+ malformed messages, bit for bit).
 """
 
 from __future__ import annotations
@@ -131,6 +135,7 @@ class Gate:
             return self.seen[-1] if self.seen else -1
 
 
+@pytest.mark.integration  # a soak (270 000 messages at running processes): the CI group, not the default run
 def test_agents_and_world_take_100k_malformed_messages(procs, run_name, capsys):
     t_test = time.monotonic()
     run = run_name

@@ -18,6 +18,10 @@ starts it): no robot but the flooding one is dropped, late commands < LATE_MAX o
 robot-ticks, the encirclement error over the window < ENCIRCLE_MAX, the recorder's largest
 lag < LAG_MAX_S, and the router reports what its bounds cut (the 300 KB payloads at least).
 The numbers come from `hunt report` of the recording, so the file is checked too.
+
+The replay is a soak (two whole 120 s runs under ~1 500-15 000 payloads/s, ~30 s of CPU each
+on 2 cores): it is in the CI group (`pytest -m integration -n 0`, run by `.ci/run`), not in
+the README's default command; the counting test below is in both.
 """
 
 from __future__ import annotations
@@ -137,6 +141,7 @@ def _flood_keys(run: str, acl: bool) -> list[tuple[str, str, int]]:
     return keys + [(P.key_world(run, "clock"), "clock", 0)]
 
 
+@pytest.mark.integration  # a soak (a whole 120 s run under a flood): the CI group, not the default run
 @pytest.mark.parametrize("acl", [True, False], ids=["acl-on", "acl-off"])
 def test_a_flood_at_1x_and_10x_does_not_empty_the_swarm(procs, run_name, tmp_path, acl, capsys):
     run = run_name

@@ -203,6 +203,7 @@ def _long_run(stepper, seed: int, steps: int = LONG_RUN_STEPS) -> float:
 
 
 @pytest.mark.slow
+@pytest.mark.integration  # a soak (40 000 steps, ~20 s of one core): the CI group, not the default run
 def test_rk4_stays_on_constraints_and_euler_drifts():
     rk4 = _long_run(model.rk4_step, seed=1)
     euler = _long_run(model.euler_step, seed=1, steps=EULER_STEPS)  # Euler drifts long before 2000 s
