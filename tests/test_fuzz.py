@@ -12,7 +12,9 @@ JSON texts. Every accepted input must re-encode to a message that decodes to its
 
 Each test counts the distinct inputs it fed and checks its share of the >= 100 000 total
 (MIN_INPUTS); hypothesis runs derandomized, so the counts and the inputs are the same on
-every run. Drawing nested values is what hypothesis spends its time on (~20-40 ms per
+every run. Each runs twice over: `[quarter]` feeds a quarter of its floor in the README's
+test command (the everyday run), `[full]` the whole floor in the CI group (`pytest -m
+integration -n 0`, which `.ci/run` runs), so CI feeds the >= 100 000 every time. Drawing nested values is what hypothesis spends its time on (~20-40 ms per
 example of `values` or `mutated_wire`, more than decoding them), so each hypothesis example
 also seeds a plain `random.Random` that draws more inputs of the same kinds (`cheap_value`,
 `cheap_mutated`: the same leaves, nesting, mutations and SPECIAL values; each well under a
@@ -48,6 +50,16 @@ MIN_INPUTS = {
     "scenario": 1_000,
 }
 TOTAL_INPUTS = 100_000
+EVERYDAY_DIVISOR = 4  # the README's command feeds MIN_INPUTS / 4 per test; the CI group all of it
+SHARES = [
+    pytest.param(EVERYDAY_DIVISOR, id="quarter"),
+    pytest.param(1, id="full", marks=[pytest.mark.integration, pytest.mark.slow]),  # the CI group
+]
+
+
+def floor(kind: str, divisor: int) -> int:
+    """The inputs a test must feed: MIN_INPUTS[kind] / divisor, rounded up."""
+    return -(-MIN_INPUTS[kind] // divisor)
 MUTANTS_PER_EXAMPLE = 40  # byte-level mutants of one valid encoding per hypothesis example
 STRUCTURED_PER_EXAMPLE = 50  # numpy-drawn field mutants per drawn mutated message (cheap; hypothesis draws are not)
 JSON_MUTANTS_PER_EXAMPLE = 2
@@ -381,10 +393,11 @@ def test_cheap_draws_cover_the_kinds_hypothesis_draws():
 # ---------------------------------------------------------------- protocol.decode
 
 
-def test_random_bytes_raise_only_protocol_error():
+@pytest.mark.parametrize("divisor", SHARES)
+def test_random_bytes_raise_only_protocol_error(divisor):
     n = [0]
 
-    @fuzz_settings(MIN_INPUTS["bytes"])
+    @fuzz_settings(floor("bytes", divisor))
     @given(st.binary(max_size=400))
     def check(data):
         decode_everywhere(data)
@@ -395,18 +408,19 @@ def test_random_bytes_raise_only_protocol_error():
                  b"\x00" * (P.MAX_BYTES + 1), "not bytes", None, 12):
         decode_everywhere(data)
         n[0] += 1
-    assert n[0] >= MIN_INPUTS["bytes"]
+    assert n[0] >= floor("bytes", divisor)
 
 
 @pytest.mark.slow
-def test_msgpack_of_any_shape_raises_only_protocol_error():
+@pytest.mark.parametrize("divisor", SHARES)
+def test_msgpack_of_any_shape_raises_only_protocol_error(divisor):
     n = [0]
     per_example = 2 + 2 * CHEAP_MSGPACK_PER_EXAMPLE
 
     def envelope(schema, fields) -> dict:  # a right-looking envelope around fields of any shape
         return {"schema": schema, "version": P.SCHEMA_VERSION, "seq": 0, "stamp_ns": 0, **fields}
 
-    @fuzz_settings(-(-MIN_INPUTS["msgpack"] // per_example))  # rounded up
+    @fuzz_settings(-(-floor("msgpack", divisor) // per_example))  # rounded up
     @given(values, schema_names, st.dictionaries(st.text(max_size=12), values, max_size=8), st.integers(0, 2**32 - 1))
     def check(value, schema, fields, seed):
         decode_everywhere(pack(value))  # any msgpack value
@@ -419,7 +433,7 @@ def test_msgpack_of_any_shape_raises_only_protocol_error():
         n[0] += per_example
 
     check()
-    assert n[0] >= MIN_INPUTS["msgpack"]
+    assert n[0] >= floor("msgpack", divisor)
 
 
 def _structured_mutants(d: dict, rng: np.random.Generator, n: int) -> list[dict]:
@@ -435,10 +449,11 @@ def _structured_mutants(d: dict, rng: np.random.Generator, n: int) -> list[dict]
 
 
 @pytest.mark.slow
-def test_mutated_valid_messages_raise_only_protocol_error():
+@pytest.mark.parametrize("divisor", SHARES)
+def test_mutated_valid_messages_raise_only_protocol_error(divisor):
     n = [0]
 
-    @fuzz_settings(-(-MIN_INPUTS["mutated"] // (1 + STRUCTURED_PER_EXAMPLE)))  # rounded up
+    @fuzz_settings(-(-floor("mutated", divisor) // (1 + STRUCTURED_PER_EXAMPLE)))  # rounded up
     @given(mutated_wire(), st.integers(0, 2**32 - 1))
     def check(d, seed):
         decode_everywhere(pack(d))
@@ -454,7 +469,7 @@ def test_mutated_valid_messages_raise_only_protocol_error():
         n[0] += 1 + STRUCTURED_PER_EXAMPLE
 
     check()
-    assert n[0] >= MIN_INPUTS["mutated"]
+    assert n[0] >= floor("mutated", divisor)
 
 
 def test_envelopes_and_schema_versions_are_refused():
@@ -507,11 +522,12 @@ def _byte_mutants(data: bytes, rng: np.random.Generator, n: int) -> list[bytes]:
     return out
 
 
-def test_byte_mutants_of_valid_encodings_raise_only_protocol_error():
+@pytest.mark.parametrize("divisor", SHARES)
+def test_byte_mutants_of_valid_encodings_raise_only_protocol_error(divisor):
     n = [0]
     encodings = [P.encode(m, seq=1, stamp_ns=2) for m in VALID]
 
-    @fuzz_settings(MIN_INPUTS["byte_mutants"] // MUTANTS_PER_EXAMPLE)
+    @fuzz_settings(-(-floor("byte_mutants", divisor) // MUTANTS_PER_EXAMPLE))  # rounded up
     @given(st.integers(0, len(encodings) - 1), st.integers(0, 2**32 - 1))
     def check(which, seed):
         rng = np.random.default_rng([FUZZ_SEED, seed])
@@ -527,7 +543,7 @@ def test_byte_mutants_of_valid_encodings_raise_only_protocol_error():
             n[0] += 1
 
     check()
-    assert n[0] >= MIN_INPUTS["byte_mutants"]
+    assert n[0] >= floor("byte_mutants", divisor)
 
 
 @given(st.sampled_from(VALID), st.integers(0, 2**63 - 1), st.integers(-(2**63), 2**63 - 1))
@@ -555,7 +571,8 @@ def _from_json(schema, data) -> None:
 
 
 @pytest.mark.slow
-def test_recording_json_raises_only_protocol_error():
+@pytest.mark.parametrize("divisor", SHARES)
+def test_recording_json_raises_only_protocol_error(divisor):
     n = [0]
     specials = [b"", b"null", b"[]", b"NaN", b'{"robot": ' + b"9" * 5000 + b"}", b'{"robot": 1' + b"0" * 30 + b"}",
                 b'{"source": "\\ud800"}', b"[" * 50_000 + b"]" * 50_000, b'{"u": ' + b"[" * 2_000 + b"]" * 2_000 + b"}",
@@ -569,7 +586,7 @@ def test_recording_json_raises_only_protocol_error():
         for m in _byte_mutants(text or b" ", rng, JSON_MUTANTS_PER_EXAMPLE - 1):
             _from_json(schema, m)
 
-    @fuzz_settings(-(-MIN_INPUTS["json"] // per_example))  # rounded up
+    @fuzz_settings(-(-floor("json", divisor) // per_example))  # rounded up
     @given(schema_names, mutated_wire() | values, st.integers(0, 2**32 - 1), st.sampled_from(specials))
     def check(schema, value, seed, special):
         rng = np.random.default_rng([FUZZ_SEED, seed])
@@ -584,7 +601,7 @@ def test_recording_json_raises_only_protocol_error():
     check()
     for msg in VALID:  # the raw channels hold exactly this JSON: it decodes back to the message
         assert P.encode(M.message_from_json(P.schema_name(msg), M.message_json(msg))) == P.encode(msg)
-    assert n[0] >= MIN_INPUTS["json"]
+    assert n[0] >= floor("json", divisor)
 
 
 # ---------------------------------------------------------------- the scenario of a JoinReply
@@ -608,7 +625,8 @@ def mutated_scenario(draw):
 
 
 @pytest.mark.slow
-def test_join_reply_scenarios_raise_only_scenario_error():
+@pytest.mark.parametrize("divisor", SHARES)
+def test_join_reply_scenarios_raise_only_scenario_error(divisor):
     """What an agent does with a JoinReply: decode it, then scenario_from_dict its scenario
     (agent/node.py refuses to join on ScenarioError)."""
     n = [0]
@@ -626,7 +644,7 @@ def test_join_reply_scenarios_raise_only_scenario_error():
         except ScenarioError:
             pass
 
-    @fuzz_settings(-(-MIN_INPUTS["scenario"] // (1 + CHEAP_SCENARIO_PER_EXAMPLE)))  # rounded up
+    @fuzz_settings(-(-floor("scenario", divisor) // (1 + CHEAP_SCENARIO_PER_EXAMPLE)))  # rounded up
     @given(mutated_scenario(), st.integers(0, 2**32 - 1))
     def check(sc, seed):
         join(sc)
@@ -635,8 +653,11 @@ def test_join_reply_scenarios_raise_only_scenario_error():
             join(cheap_mutated(r, default, duplicate=False, str_keys=True))
 
     check()
-    assert n[0] >= MIN_INPUTS["scenario"]
+    assert n[0] >= floor("scenario", divisor)
 
 
 def test_minimum_counts_add_up_to_the_issue_bar():
     assert sum(MIN_INPUTS.values()) >= TOTAL_INPUTS
+    # every floor is fed whole in the CI group (.ci/run: -m integration), a quarter everyday
+    full = [p for p in SHARES if p.values == (1,)]
+    assert len(full) == 1 and {m.name for m in full[0].marks} >= {"integration", "slow"}
