@@ -89,6 +89,9 @@ def test_a_stopped_robot_is_dropped_and_rejoins_after_sigcont(tmp_path):
 REJOIN_CYCLES = 20  # issue 17: dropped and back in, with its id, on the first try, 20 times in a row
 
 
+# a soak (20 cycles, ~25 s): in the CI group (.ci/run: -m integration -n 0), not the README's
+# command, which keeps the one-cycle test above
+@pytest.mark.integration
 def test_a_dropped_robot_gets_back_in_on_the_first_try_every_time(tmp_path):
     """SIGSTOP past the deadlines, SIGCONT, REJOIN_CYCLES times: every time the world drops the
     robot once and takes it back at its first request (clocks queued while it hung must not
