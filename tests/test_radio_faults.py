@@ -143,14 +143,25 @@ def test_at_30_percent_loss_the_group_still_encircles():
         assert s["encirclement_error"] < ENCIRCLEMENT_BAR, (seed, s["encirclement_error"])
 
 
-def _partition_run(seed):
-    sc = load_scenario("hunt", sets=[LAST_40_S, CUT], seed=seed)
-    return sc, run(sc)
+@pytest.fixture(scope="module")
+def partition_run():
+    """seed -> (scenario, log) of the partitioned hunt, run once per seed for the two tests
+    below (the run is deterministic: both see the very run they would have made)."""
+    cache: dict = {}
+
+    def get(seed: int):
+        if seed not in cache:
+            sc = load_scenario("hunt", sets=[LAST_40_S, CUT], seed=seed)
+            cache[seed] = sc, run(sc)
+        return cache[seed]
+
+    return get
 
 
+@pytest.mark.slow  # a whole 120 s hunt
 @pytest.mark.parametrize("seed", SEEDS)
-def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(seed):
-    sc, log = _partition_run(seed)
+def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(partition_run, seed):
+    sc, log = partition_run(seed)
     t = log.t
     filters = np.isfinite(log.est_rel[..., 0]).sum(axis=2)  # (K, N)
     during = (t > PARTITION[0] + 2 * sc.estimator.teammate_timeout_s) & (t < PARTITION[1])
@@ -167,9 +178,10 @@ def test_after_a_partition_the_teammate_filters_come_back_and_reconverge(seed):
 # control.group_memory_s (a teammate unheard for a while still counts in N: no R_R jump),
 # spring_accel_max (the spring bounded near the ring) and spring_guard_m (a collision guard
 # under the bound). Numbers: docs/RELIABILITY.md.
+@pytest.mark.slow  # a whole 120 s hunt
 @pytest.mark.parametrize("seed", SEEDS)
-def test_after_a_partition_the_group_reforms(seed):
-    _, log = _partition_run(seed)
+def test_after_a_partition_the_group_reforms(partition_run, seed):
+    _, log = partition_run(seed)
     enc = summarize(log)["encirclement_error"]
     assert enc < ENCIRCLEMENT_BAR, enc
 
@@ -189,6 +201,7 @@ def test_bad_spring_bound_keys_are_refused_by_name(key, value, message):
     assert scenario_from_dict({"control": {"spring_accel_max": "none"}}).control.spring_accel_max is None
 
 
+@pytest.mark.slow  # a whole 120 s hunt
 def test_without_the_spring_bound_and_group_memory_seed_2_does_not_reform():
     """The previous defaults (Eq 100 spring unbounded, group_memory_s = 0) on seed 2: the
     robots thrown out at the re-merge are still 6.7 and 7.1 m from the target on average
