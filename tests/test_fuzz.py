@@ -192,6 +192,16 @@ def _delete(value, path):
     return value[:head] + value[head + 1 :]
 
 
+def _grow(d, path):
+    """A list one item longer, or a map with an unknown key, at the parent of `path`."""
+    parent = d
+    for p in path[:-1]:
+        parent = parent[p]
+    if isinstance(parent, list):
+        return _replace(d, path[:-1], parent + [parent[path[-1]]])
+    return _replace(d, path[:-1], {**parent, "zz": parent[path[-1]]})
+
+
 @st.composite
 def mutated_wire(draw):
     """The wire map of a valid message with 1-3 mutations anywhere (envelope included)."""
@@ -206,15 +216,8 @@ def mutated_wire(draw):
             d = _delete(d, path)
         elif op == "extra":
             d = {**d, draw(st.text(max_size=8)): draw(values)}
-        else:  # a list one item longer, or a map with an unknown key
-            target = d
-            for p in path[:-1]:
-                target = target[p]
-            parent = target
-            if isinstance(parent, list):
-                d = _replace(d, path[:-1], parent + [parent[path[-1]]])
-            else:
-                d = _replace(d, path[:-1], {**parent, "zz": parent[path[-1]]})
+        else:
+            d = _grow(d, path)
         if not isinstance(d, dict):
             break
     return d
@@ -329,13 +332,7 @@ def cheap_mutated(r: random.Random, d: dict, duplicate: bool = True, str_keys: b
         elif op == "extra":
             d = {**d, cheap_text(r, 8): cheap_value(r, str_keys=str_keys)}
         else:
-            parent = d
-            for p in path[:-1]:
-                parent = parent[p]
-            if isinstance(parent, list):
-                d = _replace(d, path[:-1], parent + [parent[path[-1]]])
-            else:
-                d = _replace(d, path[:-1], {**parent, "zz": parent[path[-1]]})
+            d = _grow(d, path)
         if not isinstance(d, dict):
             break
     return d
