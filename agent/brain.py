@@ -113,7 +113,8 @@ class Brain:
         q_dd_d = control.desired_acceleration(rel_team, x_it, a_t, R_R, c)
         hold = False
         if c.safety and sense.proximity:  # the safety layer (ours): nothing near, no effect
-            safe = control.safety_acceleration(sense.proximity, sense.theta, own_vel, rel_team, x_it, q_dd_d, c, rp)
+            safe = control.safety_acceleration(sense.proximity, sense.theta, own_vel, rel_team, x_it, q_dd_d, c, rp,
+                                                sc.target.radius_m)
             if safe is not None:
                 q_dd_d, hold = (safe[0], safe[1]), safe[2]
         if c.desired_velocity == "integrated":

@@ -100,14 +100,15 @@ def desired_acceleration(
 
 
 def safety_acceleration(proximity, theta: float, own_vel, rel_team, x_it, q_dd_d,
-                        c: ControlParams, r: RobotParams):
+                        c: ControlParams, r: RobotParams, r_t: float):
     """The safety layer (ours, issue 14): q_dd_d of the group law corrected for what the
     proximity sensor sees, as (ax, ay, hold); None when no return is near enough to matter
     (then the caller leaves q_dd_d untouched: the paper's law, bit for bit).
 
     proximity: (range, bearing) returns relative to the own centre (inertial axes, as
     Sense.proximity); rel_team: the teammate filters' relative states [x, x_dot, y, y_dot]
-    (Estimate rows); x_it: the target filter's relative state or None. For a return at p:
+    (Estimate rows); x_it: the target filter's relative state or None; r_t: the target
+    disc's radius (target.radius_m). For a return at p:
 
     * c: its distance to the own footprint (an L x robot.width_m rectangle along theta), n
       the unit vector from the footprint's nearest point to p;
@@ -128,7 +129,7 @@ def safety_acceleration(proximity, theta: float, own_vel, rel_team, x_it, q_dd_d
     half_diag = math.hypot(hl, hw)
     ct, st = math.cos(theta), math.sin(theta)
     gate_r2 = (half_diag + c.safety_gate_m) ** 2
-    gate_t2 = (0.5 + c.safety_gate_m) ** 2
+    gate_t2 = (r_t + c.safety_gate_m) ** 2
     ax, ay = q_dd_d
     hit = hold = False
     for rho, psi in proximity:  # every return (how far one can act depends on its v_c)

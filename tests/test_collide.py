@@ -256,17 +256,17 @@ def test_safety_acceleration_is_none_unless_a_return_is_within_its_stopping_enve
     d0, d_s = c.safety_min_clearance_m, c.safety_clearance_m
     reach = d0 + _stopping(1.0, c) + 2.0 * d_s  # the envelope ahead of the front face
     far = ((r.d + reach + 0.01, 0.0), (0.5 * r.width_m + d0 + 2.0 * d_s + 0.01, math.pi / 2))  # ahead; abeam, not closing
-    assert control.safety_acceleration(far, 0.0, (1.0, 0.0), [], None, (2.0, 1.0), c, r) is None
+    assert control.safety_acceleration(far, 0.0, (1.0, 0.0), [], None, (2.0, 1.0), c, r, R) is None
     # m = 1.5 d_s, the outer band: half the law's +x component removed, nothing else
     outer = ((r.d + reach - 0.5 * d_s, 0.0),)
-    ax, ay, hold = control.safety_acceleration(outer, 0.0, (1.0, 0.0), [], None, (2.0, 1.0), c, r)
+    ax, ay, hold = control.safety_acceleration(outer, 0.0, (1.0, 0.0), [], None, (2.0, 1.0), c, r, R)
     assert (ax, ay, hold) == (pytest.approx(1.0, abs=EXACT), pytest.approx(1.0, abs=EXACT), False)
     # the law pulling away from the body: the outer band leaves it alone
-    assert control.safety_acceleration(outer, 0.0, (1.0, 0.0), [], None, (-2.0, 1.0), c, r) is None
+    assert control.safety_acceleration(outer, 0.0, (1.0, 0.0), [], None, (-2.0, 1.0), c, r, R) is None
     # m = d_s / 2, the inner band: w = 1/2; the law's +x component removed; the push and
     # the brake on v_c = 1 m/s; the y component untouched; no hold (m > 0)
     near = ((r.d + reach - 1.5 * d_s, 0.0),)
-    ax, ay, hold = control.safety_acceleration(near, 0.0, (1.0, 0.0), [], None, (2.0, 1.0), c, r)
+    ax, ay, hold = control.safety_acceleration(near, 0.0, (1.0, 0.0), [], None, (2.0, 1.0), c, r, R)
     assert ax == pytest.approx(-(c.safety_gain * 0.5 + c.safety_brake * 0.5 * 1.0), abs=EXACT)
     assert ay == pytest.approx(1.0, abs=EXACT)
     assert not hold
@@ -285,22 +285,22 @@ def test_safety_acceleration_takes_the_closing_speed_of_the_body_it_matches():
     centre = r.d + clear + 1.0  # the teammate's estimated centre, 1 m beyond its nearest point
     law = (2.0, 0.0)
     with_us = [[centre, 0.0, 0.0, 0.0]]
-    ax, ay, hold = control.safety_acceleration(ret, 0.0, (1.0, 0.0), with_us, None, law, c, r)
+    ax, ay, hold = control.safety_acceleration(ret, 0.0, (1.0, 0.0), with_us, None, law, c, r, R)
     w = 1.0 - (clear - d0) / d_s
     assert ax == pytest.approx(-c.safety_gain * w, abs=EXACT) and ay == 0.0 and not hold
-    ax, _, hold = control.safety_acceleration(ret, 0.0, (1.0, 0.0), [], None, law, c, r)
+    ax, _, hold = control.safety_acceleration(ret, 0.0, (1.0, 0.0), [], None, law, c, r, R)
     assert ax == pytest.approx(-(c.safety_gain * 2.0 + c.safety_brake * 2.0 * 1.0), abs=EXACT) and hold
     closing = [[centre, -0.5, 0.0, 0.0]]
     m = clear - d0 - _stopping(0.5, c)
     w = min(2.0, 1.0 - m / d_s)
-    ax, _, _ = control.safety_acceleration(ret, 0.0, (1.0, 0.0), closing, None, law, c, r)
+    ax, _, _ = control.safety_acceleration(ret, 0.0, (1.0, 0.0), closing, None, law, c, r, R)
     assert ax == pytest.approx(2.0 - min(1.0, 2.0 - m / d_s) * 2.0 - (c.safety_gain * w + c.safety_brake * w * 0.5),
                                abs=EXACT)
     # beyond the gate the teammate does not match: the body is at rest again
     gone = [[centre + RobotParams().width_m + c.safety_gate_m + 1.0, 0.0, 0.0, 0.0]]
-    assert control.safety_acceleration(ret, 0.0, (1.0, 0.0), gone, None, law, c, r)[2]
+    assert control.safety_acceleration(ret, 0.0, (1.0, 0.0), gone, None, law, c, r, R)[2]
     target = [r.d + clear + 0.5, 0.0, 0.0, 0.0]  # the target disc's centre, r_t beyond the return
-    ax_t, _, hold = control.safety_acceleration(ret, 0.0, (1.0, 0.0), [], target, law, c, r)
+    ax_t, _, hold = control.safety_acceleration(ret, 0.0, (1.0, 0.0), [], target, law, c, r, R)
     assert ax_t == pytest.approx(-c.safety_gain * (1.0 - (clear - d0) / d_s), abs=EXACT) and not hold
 
 
