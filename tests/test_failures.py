@@ -25,6 +25,7 @@ from tests.runtime_helpers import ClockWatch, Procs, alive, client_session, desc
 pytestmark = pytest.mark.slow  # every test starts real processes
 
 STOP_AT_S = 30.0  # simulated s
+RUN_DURATION_S = 60.0  # simulated s: 30 s past the stop; the re-join takes a tick or two (0.05 s measured)
 DEADLINE_S = 0.2  # lockstep wall-clock deadline per tick
 MAX_MISSES = 3
 DROP_WALL_MAX_S = DEADLINE_S * MAX_MISSES + 2.0  # documented bound + scheduling slack
@@ -53,7 +54,7 @@ def test_a_stopped_robot_is_dropped_and_rejoins_after_sigcont(tmp_path):
             watch, raw_truth = ClockWatch(), []
             subs = [session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock),
                     session.declare_subscriber(P.key_world(run, "truth"), lambda s: raw_truth.append(s.payload.to_bytes()))]
-            world = procs.start("world", "world", "hunt", "--connect", ep, "--run", run, "--duration", "120",
+            world = procs.start("world", "world", "hunt", "--connect", ep, "--run", run, "--duration", str(RUN_DURATION_S),
                                 "--clock", "lockstep", "--deadline-s", str(DEADLINE_S), "--max-misses", str(MAX_MISSES))
             agents = {i: procs.start(f"agent{i}", "agent", "--connect", ep, "--run", run, "--id", str(i))
                       for i in range(4)}
