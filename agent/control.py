@@ -13,6 +13,7 @@
 | D           | R_it - (R_t + delta)                                 | m       | 101     |
 | a_s, R_s    | spring bound near the ring (ours, spring_accel_max)  | m/s^2, m| 100     |
 | d_g         | collision guard under the bound (ours)               | m       | 100     |
+| k_sl, R_sl  | ring slide: gain fraction, range (ours, issue 14)    | -, m    | 100     |
 
 Scalar functions use `math` (one robot per call: this is the per-tick hot path).
 Relative vectors follow Eq 99: r_ij = p_j - p_i, r_it = p_t - p_i.
@@ -53,6 +54,15 @@ def desired_acceleration(
     The bound alone lets approaching robots come within 1.2-2 m (8 of 40 hunt/cover seeds),
     so a teammate closer than control.spring_guard_m and closing still gets the part of the
     spring below that distance, unbounded.
+
+    With control.ring_slide = k_sl > 0 (ours, issue 14: bodies cannot pass through each
+    other), a teammate closer than R_sl = max(R_R, ring_slide_range_m) that lies within
+    ring_slide_cone_deg of the line through the own centre and the target, and nearer the
+    target than the own robot, pushes the own robot along the ring (the tangent about the
+    target, away from the teammate's side; exactly on the ray, counter-clockwise) at
+    k_sl k_p (R_sl - R_ij) (1 - sin(angle) / sin(cone)), inside the spring bound. The
+    springs alone are radial between two robots stacked on one ray, so the outer one would
+    stay outside the ring for good; the inner one holds its place.
     """
     ax = 0.0
     ay = 0.0
@@ -63,6 +73,9 @@ def desired_acceleration(
     bound = c.spring_accel_max if c.spring_accel_max is not None and R_it < c.spring_bound_radius else None
     sx = sy = 0.0  # the springs apart, to be bounded
     guard = c.spring_guard_m if c.spring_guard_m is not None else 0.0
+    slide = c.ring_slide if R_it > 1e-9 else 0.0
+    sin_cone = math.sin(math.radians(c.ring_slide_cone_deg))
+    R_slide = max(R_R, c.ring_slide_range_m)
     for row in rows:
         jx, jxd, jy, jyd = row[0], row[1], row[2], row[3]
         R = math.hypot(jx, jy)
@@ -80,6 +93,23 @@ def desired_acceleration(
                     g = c.kp * (R - guard) / R
                     ax += g * jx
                     ay += g * jy
+        if slide > 0.0 and R_slide > R > 1e-9:
+            # ring slide (ours): the outer robot of a pair nearly on one ray from the target
+            # is pushed along the ring (a radial stack has no sideways force)
+            cr = x * jy - y * jx  # R_it R sin(angle between r_it and r_ij)
+            sn = cr / (R_it * R)
+            if abs(sn) < sin_cone and R_it > math.hypot(jx - x, jy - y):
+                # only the outer robot of the pair moves (the inner one holds the ring);
+                # away from the teammate's side, on the ray counter-clockwise
+                ccw = cr >= 0.0
+                k = slide * c.kp * (R_slide - R) * (1.0 - abs(sn) / sin_cone) / R_it
+                tx, ty = (y * k, -x * k) if ccw else (-y * k, x * k)
+                if bound is None:
+                    ax += tx
+                    ay += ty
+                else:
+                    sx += tx
+                    sy += ty
         ax += c.kd * jxd  # k_d (q_dot_j - q_dot_i): always on
         ay += c.kd * jyd
     if bound is not None:

@@ -19,6 +19,7 @@ interpretation ledger). Derived quantities are properties, never stored defaults
 | k_p, k_d   | control.kp, kd        | robot-robot spring / damper, Eq 100       | 1/s^2, 1/s| Table 1       |
 | a_s, R_s   | control.spring_accel_max, spring_bound_radius | bound on the Eq 100 springs near the ring | m/s^2, m | ours |
 | d_g        | control.spring_guard_m | collision guard under the spring bound    | m         | ours          |
+| k_sl, R_sl | control.ring_slide, ring_slide_range_m, ring_slide_cone_deg | ring slide: a radial stack pushed along the ring | -, m, deg | ours (bodies) |
 | k_p1^t ... | control.kp_t_far ...  | robot-target gains far / near, Eq 103     | 1/s^2, 1/s| Table 1       |
 | delta, a   | control.delta, a      | gain switching, Eqs 101-102               | m, 1/sqrt(m) | Table 1    |
 | k_Phi      | control.k_phi         | steering loop gain, Eq 35                 | 1/s       | Table 1       |
@@ -125,6 +126,9 @@ class ControlParams:
     spring_accel_max: float | None = 1.0  # a_s, m/s^2: |sum of the Eq 100 springs| <= a_s while R_it < spring_bound_radius (ours, 1.0 = tau2_max / m; "none": unbounded, Eq 100 literal)
     spring_guard_m: float | None = 2.5  # d_g, m: with the bound, a teammate closer than d_g and closing gets k_p (R_ij - d_g) e_ij on top, unbounded (ours, L + 0.5 m; "none": no guard)
     spring_bound_radius: float = 11.0  # R_s, m: the spring bound applies while R_it < R_s (= R_t + 3 delta; beyond, the full spring keeps approaching robots apart)
+    ring_slide: float = 0.7  # ours (issue 14): the outer robot of a pair nearly on one ray from the target is pushed along the ring at this fraction of k_p (R_slide - R_ij) (0: off, Eq 100)
+    ring_slide_range_m: float = 3.5  # R_sl, m: the ring slide acts on teammates closer than max(R_R, this) (ours: L + 1.5 m, where the safety layer holds bodies apart)
+    ring_slide_cone_deg: float = 30.0  # deg: "nearly on one ray": the teammate within this angle of the line through the own centre and the target; the push fades to 0 at its edge (ours)
     desired_velocity: str = "own_plus_accel"  # own_plus_accel | integrated (literal)
     steering_law: str = "smooth"  # smooth (ours) | paper (Eqs 31-35 literal)
     tau2_with_saturated_tau1: bool = True  # ours; False: Eq 26 with the ideal tau1 (literal)

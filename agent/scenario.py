@@ -139,7 +139,7 @@ POSITIVE = (
     "control.k_phi", "control.R_t", "control.R_R", "control.cover_factor",
     "control.hunt_slack", "control.horizon_s", "control.brake_time_s",
     "control.spring_accel_max", "control.spring_bound_radius", "control.spring_guard_m",
-    "control.safety_clearance_m", "control.safety_decel",
+    "control.safety_clearance_m", "control.safety_decel", "control.ring_slide_range_m",
     "estimator.teammate_timeout_s",
     "radio.max_range_m",
 )  # fmt: skip
@@ -153,6 +153,7 @@ NON_NEGATIVE = (
     "radio.loss", "radio.delay_ticks",
     "target.radius_m", "sensors.proximity_radius_m", "control.safety_gain", "control.safety_brake",
     "control.safety_min_clearance_m", "control.safety_reaction_s", "control.safety_gate_m",
+    "control.ring_slide",
     "contact.release_m",
     "initial.spawn_heading_spread_deg", "initial.spawn_min_separation",
 )  # fmt: skip
@@ -219,6 +220,11 @@ def _validate(s: Scenario) -> None:
         ctl.R_R is None or ctl.spacing == "fixed",
         f"control.R_R = {ctl.R_R!r} has no effect with control.spacing = \"{ctl.spacing}\" (R_R is derived"
         f" from the group size there); set control.spacing = \"fixed\" to use it, or R_R = \"none\"",
+    )
+
+    _check(
+        0.0 < ctl.ring_slide_cone_deg < 90.0,
+        f"control.ring_slide_cone_deg must be in (0, 90), got {ctl.ring_slide_cone_deg!r}",
     )
 
     init = s.initial

@@ -267,6 +267,43 @@ def test_collision_guard_under_the_bound_acts_on_closing_teammates_only():
                                   control.desired_acceleration(team, tgt, (0.0, 0.0), R_R, no_guard))
 
 
+def test_ring_slide_pushes_the_outer_robot_of_a_radial_stack_along_the_ring():
+    """control.ring_slide = k_sl (ours, issue 14): a teammate nearer than R_sl =
+    max(R_R, ring_slide_range_m), within the cone about the line through the own centre and
+    the target, and nearer the target, adds k_sl k_p (R_sl - R) (1 - sin / sin(cone)) along the
+    tangent about the target, away from its side (on the ray: counter-clockwise); the inner
+    robot, a teammate outside the cone or beyond R_sl, and k_sl = 0 add nothing."""
+    c = ControlParams(spring_accel_max=None)  # no bound: the closed form shows
+    off = ControlParams(spring_accel_max=None, ring_slide=0.0)
+    assert (c.ring_slide, c.ring_slide_range_m, c.ring_slide_cone_deg) == (0.7, 3.5, 30.0)
+    R_R = 2.68  # cover 8's R_R < R_sl = 3.5 m
+    tgt = np.array([5.0, 0.0, 0.0, 0.0])  # target 5 m along +x, at R_t: its spring is 0
+    sin_cone = math.sin(math.radians(c.ring_slide_cone_deg))
+
+    def slide(team):
+        got = control.desired_acceleration(np.array(team), tgt, (0.0, 0.0), R_R, c)
+        base = control.desired_acceleration(np.array(team), tgt, (0.0, 0.0), R_R, off)
+        return np.subtract(got, base)
+
+    # on the ray, between the own robot and the target: counter-clockwise about the target,
+    # from (-5, 0) relative to it, is -y
+    np.testing.assert_allclose(slide([[2.0, 0.0, 0.0, 0.0]]), [0.0, -0.7 * c.kp * (3.5 - 2.0)], atol=ACC_TOL)
+    # 8.5 deg off the ray on the +y side (clockwise of the own robot): again -y, weighted
+    R = math.hypot(2.0, 0.3)
+    sn = 5.0 * 0.3 / (5.0 * R)
+    np.testing.assert_allclose(slide([[2.0, 0.0, 0.3, 0.0]]),
+                               [0.0, -0.7 * c.kp * (3.5 - R) * (1.0 - sn / sin_cone)], atol=ACC_TOL)
+    # mirrored to the -y side: +y
+    np.testing.assert_allclose(slide([[2.0, 0.0, -0.3, 0.0]]),
+                               [0.0, 0.7 * c.kp * (3.5 - R) * (1.0 - sn / sin_cone)], atol=ACC_TOL)
+    # the inner robot of the pair (its teammate behind it, farther from the target) holds
+    np.testing.assert_array_equal(slide([[-2.0, 0.0, 0.0, 0.0]]), [0.0, 0.0])
+    # outside the cone (40 deg off the ray), or beyond R_sl: nothing
+    np.testing.assert_array_equal(slide([[2.0 * math.cos(math.radians(40)), 0.0, 2.0 * math.sin(math.radians(40)), 0.0]]),
+                                  [0.0, 0.0])
+    np.testing.assert_array_equal(slide([[3.6, 0.0, 0.0, 0.0]]), [0.0, 0.0])
+
+
 # --------------------------------------------------------------------------- smooth law
 
 

@@ -206,9 +206,10 @@ def test_without_the_spring_bound_and_group_memory_seed_2_does_not_reform():
     """The previous defaults (Eq 100 spring unbounded, group_memory_s = 0) on seed 2: the
     robots thrown out at the re-merge are still 6.7 and 7.1 m from the target on average
     (0.329; the defaults: 0.029). Either key alone is not enough (docs/RELIABILITY.md). The
-    previous defaults had no safety layer either (with it: 0.294)."""
+    previous defaults had no safety layer and no ring slide either (with the safety layer: 0.294;
+    with the ring slide: 0.270)."""
     sc = load_scenario("hunt", sets=[LAST_40_S, CUT, "control.spring_accel_max=none", "control.group_memory_s=0",
-                                     "control.safety=false"], seed=2)
+                                     "control.safety=false", "control.ring_slide=0"], seed=2)
     s = summarize(run(sc))
     assert s["encirclement_error"] > 3 * ENCIRCLEMENT_BAR, s["encirclement_error"]
     assert max(s["distance_to_target_m"]["per_robot_mean"]) > 7.0, s["distance_to_target_m"]
