@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import json
+import re
 import socket
 import struct
 import threading
@@ -36,6 +37,9 @@ class Received:
     data: bytes
 
 
+_UNKNOWN_CHANNEL = re.compile(r"Unknown channel ID: (\d+)")  # the server's status on such a subscription
+
+
 @dataclass
 class LiveClient:
     url: str
@@ -48,6 +52,7 @@ class LiveClient:
     subs: dict[int, int] = field(default_factory=dict)  # subscription id -> channel id
     got: list[Received] = field(default_factory=list)
     error: str | None = None
+    resubscribed: int = 0  # subscriptions the server refused as an unknown channel and made again
 
     def connect(self, timeout_s: float = 30.0) -> LiveClient:
         """Connect (retrying until the server is up), read serverInfo and advertise, subscribe."""
@@ -114,6 +119,16 @@ class LiveClient:
                         for ch in msg["channels"]:
                             self.channels[ch["id"]] = ch
                         self._subscribe_new()
+                    elif msg.get("op") == "status" and (m := _UNKNOWN_CHANNEL.search(str(msg.get("message")))):
+                        # foxglove-sdk 0.30, under load: a subscription to a channel it had just
+                        # advertised, made while the channel was still being added, is refused
+                        # as an unknown channel id; subscribe again, as a client that wants it does
+                        cid = int(m.group(1))
+                        if cid in self.channels:
+                            self.subs = {s: c for s, c in self.subs.items() if c != cid}
+                            self.resubscribed += 1
+                            time.sleep(0.05)
+                            self._subscribe_new()
                     continue
                 self._binary(frame)
         except ConnectionClosed:

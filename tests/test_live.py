@@ -136,6 +136,8 @@ def test_a_client_connected_before_the_channels_exist_gets_them():
             server.log("/a", b'{"a": 1}', now)
             server.log("/b", b'{"b": 1}', now)
             time.sleep(0.06)
+        print(f"\n[live early] subscriptions made again after an unknown-channel refusal: "
+              f"{every.resubscribed + waited.resubscribed}")
         assert every.of("/a") and every.of("/b"), every.channels
         assert waited.of("/b") and not waited.of("/a")
         every.close()
