@@ -191,7 +191,9 @@ ROUTER_DOWN_S = 1.0  # s between the router's end and its restart
 RT_DURATION_S = 24.0  # simulated, realtime at rate 2: 12 s wall
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGKILL], ids=["SIGTERM", "SIGKILL"])
+# SIGKILL (no goodbye to any session) in the README's command; SIGTERM in the CI group too
+@pytest.mark.parametrize("signum", [pytest.param(signal.SIGTERM, marks=pytest.mark.integration), signal.SIGKILL],
+                         ids=["SIGTERM", "SIGKILL"])
 def test_a_router_restart_during_a_realtime_run_is_survived(tmp_path, signum):
     """Kill the router mid-run and start it again on the same port: sessions reconnect (zenoh
     re-declares tokens and subscribers), no robot leaves, the run completes, and the gap is

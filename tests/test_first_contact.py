@@ -299,17 +299,21 @@ def test_every_leave_is_printed_with_its_cause_and_ctrl_c_prints_what_ran(procs,
 @pytest.mark.slow
 def test_forked_agents_equal_agents_started_as_new_interpreters(tmp_path, run_name):
     """HUNT_AGENT_SERVER=0 starts every agent as its own interpreter (the old way): the same
-    lockstep run, bit for bit (forking changes where an agent comes from, not what it does)."""
+    lockstep run, bit for bit (forking changes where an agent comes from, not what it does).
+    Compared with `hunt sim`, which the forked agents of the default `hunt up` equal bit for
+    bit (tests/test_runtime.py): the in-process run is the cheaper reference."""
     trajectories = {}
-    for server in ("1", "0"):
-        npz = tmp_path / f"server-{server}.npz"
-        env = {**os.environ, "HUNT_AGENT_SERVER": server}
-        r = hunt("up", "hunt", "--duration", "10", "--no-record", "--run", f"{run_name}-{server}",
-                 "--trajectory", str(npz), env=env, timeout_s=180.0)
+    for kind in ("interpreters", "sim"):
+        npz = tmp_path / f"{kind}.npz"
+        if kind == "sim":
+            r = hunt("sim", "hunt", "--duration", "10", "--trajectory", str(npz))
+        else:
+            r = hunt("up", "hunt", "--duration", "10", "--no-record", "--run", f"{run_name}-0",
+                     "--trajectory", str(npz), env={**os.environ, "HUNT_AGENT_SERVER": "0"}, timeout_s=180.0)
         assert r.returncode == 0, r.stderr[-3000:]
-        trajectories[server] = np.load(npz)
+        trajectories[kind] = np.load(npz)
     for key in ("t", "robots", "target"):
-        assert trajectories["1"][key].tobytes() == trajectories["0"][key].tobytes(), key
+        assert trajectories["interpreters"][key].tobytes() == trajectories["sim"][key].tobytes(), key
 
 
 @pytest.mark.slow

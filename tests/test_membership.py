@@ -2,7 +2,7 @@
 
 One of four robots leaves at t = 40 s, or a fifth joins at t = 40 s, in a 120 s hunt scored
 over 80-120 s:
-  * in `hunt sim` ([schedule] events), seeds 1-5: the remaining three have
+  * in `hunt sim` ([schedule] events), seeds 1-5 (1-3 in the README's command): the remaining three have
     encirclement_error < 0.1 and max_angular_gap_ratio < 1.3 at the end; all five after a
     join have encirclement_error < 0.1;
   * in `hunt up` with real processes (the launcher ends the leaving agent and starts the
@@ -62,7 +62,9 @@ def check_bars(case: str, s: dict) -> None:
 
 
 @pytest.mark.slow  # a whole 120 s hunt each, as test_sim's hunts
-@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+# seeds 1-3 in the README's command, 4-5 in the CI group (-m integration) as well
+@pytest.mark.parametrize("seed", [1, 2, 3, pytest.param(4, marks=pytest.mark.integration),
+                                  pytest.param(5, marks=pytest.mark.integration)])
 @pytest.mark.parametrize("case", ["leave", "join"])
 def test_group_reforms_in_process(case, seed):
     s = summarize(sim.run(scenario(case, seed)))
