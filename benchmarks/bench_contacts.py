@@ -8,8 +8,9 @@ For hunt and cover with 4, 6 and 8 robots (seeds 1-20) and the radio partition o
 docs/RELIABILITY.md (hunt, 4 robots, {0,1} | {2,3} over 40-60 s, window 80-120 s; seeds
 1-10), runs `tools.sim.run` twice per seed:
 
-* before: `contact.response = none`, `control.safety = false` - the trajectories of the code
-  before bodies existed, bit for bit (the proximity sensor draws from its own generator and
+* before: `contact.response = none`, `control.safety = false`, `control.ring_slide = 0` -
+  the trajectories of the code before bodies existed (bit for bit in the 4-robot hunt;
+  docs/BENCHMARKS.md) (the proximity sensor draws from its own generator and
   nothing reads it); contacts are still detected, so "before" counts the overlaps that used
   to go unseen;
 * after: the defaults (stop response, proximity sensor, safety layer).
@@ -32,7 +33,7 @@ import time
 
 from benchmarks.interpretations import parse_seeds
 
-BEFORE = ["contact.response=none", "control.safety=false"]
+BEFORE = ["contact.response=none", "control.safety=false", "control.ring_slide=0"]
 PARTITION = ["run.window_s=[80.0, 120.0]", "radio.partitions=[[40.0, 60.0, [0, 1], [2, 3]]]"]
 
 

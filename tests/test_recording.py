@@ -97,7 +97,7 @@ IN_FLIGHT_S = 0.3  # s wall: messages sent this close to the kill may still be o
 CLOCK_SKEW_S = 0.1  # s wall: the observer and the recorder stamp one message this far apart at most
 JOIN_AT_S = 3.0  # s simulated: start the 5th agent (realtime, rate 2)
 LEAVE_AT_S = 8.0  # s simulated: SIGKILL robot 1
-MEMBERSHIP_RUN_S = 16.0
+MEMBERSHIP_RUN_S = 20.0  # 6 s wall after the leave time: a late 5th agent (slow start) still leaves room
 # schemas whose every message carries its sender's sequence (the others get the channel's count)
 SENDER_SEQUENCED = {"hunt.Sense", "hunt.Actuate", "hunt.Radio", "hunt.Estimate", "hunt.Truth"}
 DISK_LIMIT_KIB = 400  # "disk full" after 400 KiB: a few dozen chunks of a 4-robot run
@@ -953,8 +953,12 @@ def test_joins_and_leaves_while_recording_appear_in_the_file_and_the_report(proc
         procs.start("agent", "agent", "--id", "4", *common)
         wait_for(lambda: 4 in box["clock"].robots and box["clock"].t_s >= LEAVE_AT_S, RUN_TIMEOUT_S,
                  "robot 4 to join and the clock to pass the leave time")
+        t_kill = box["clock"].t_s
         agents[1].signal(signal.SIGKILL)
-        wait_for(lambda: 1 not in box["clock"].robots, RUN_TIMEOUT_S, "robot 1 to leave")
+        wait_for(lambda: 1 not in box["clock"].robots or world.poll() is not None, RUN_TIMEOUT_S,
+                 "robot 1 to leave")
+        assert 1 not in box["clock"].robots, (
+            f"the run ended (t = {box['clock'].t_s:g} s) before robot 1, killed at t = {t_kill:g} s, left")
         assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-2000:]
         assert rec.wait(EXIT_TIMEOUT_S) == 0, rec.stderr()[-2000:]
     finally:
