@@ -271,8 +271,8 @@ def test_ring_slide_pushes_the_outer_robot_of_a_radial_stack_along_the_ring():
     """control.ring_slide = k_sl (ours, issue 14): a teammate nearer than R_sl =
     max(R_R, ring_slide_range_m), within the cone about the line through the own centre and
     the target, and nearer the target, adds k_sl k_p (R_sl - R) (1 - sin / sin(cone)) along the
-    tangent about the target, away from its side (on the ray: counter-clockwise); the inner
-    robot, a teammate outside the cone or beyond R_sl, and k_sl = 0 add nothing."""
+    tangent about the target, away from its side (on the ray: counter-clockwise), measured
+    against k_sl = 0; the inner robot, a teammate outside the cone or beyond R_sl add nothing."""
     c = ControlParams(spring_accel_max=None)  # no bound: the closed form shows
     off = ControlParams(spring_accel_max=None, ring_slide=0.0)
     assert (c.ring_slide, c.ring_slide_range_m, c.ring_slide_cone_deg) == (0.7, 3.5, 30.0)

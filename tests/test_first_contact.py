@@ -302,18 +302,15 @@ def test_forked_agents_equal_agents_started_as_new_interpreters(tmp_path, run_na
     lockstep run, bit for bit (forking changes where an agent comes from, not what it does).
     Compared with `hunt sim`, which the forked agents of the default `hunt up` equal bit for
     bit (tests/test_runtime.py): the in-process run is the cheaper reference."""
-    trajectories = {}
-    for kind in ("interpreters", "sim"):
-        npz = tmp_path / f"{kind}.npz"
-        if kind == "sim":
-            r = hunt("sim", "hunt", "--duration", "10", "--trajectory", str(npz))
-        else:
-            r = hunt("up", "hunt", "--duration", "10", "--no-record", "--run", f"{run_name}-0",
-                     "--trajectory", str(npz), env={**os.environ, "HUNT_AGENT_SERVER": "0"}, timeout_s=180.0)
-        assert r.returncode == 0, r.stderr[-3000:]
-        trajectories[kind] = np.load(npz)
+    up, sim = tmp_path / "interpreters.npz", tmp_path / "sim.npz"
+    r = hunt("up", "hunt", "--duration", "10", "--no-record", "--run", f"{run_name}-0", "--trajectory", str(up),
+             env={**os.environ, "HUNT_AGENT_SERVER": "0"}, timeout_s=180.0)
+    assert r.returncode == 0, r.stderr[-3000:]
+    r = hunt("sim", "hunt", "--duration", "10", "--trajectory", str(sim))
+    assert r.returncode == 0, r.stderr[-3000:]
+    a, b = np.load(up), np.load(sim)
     for key in ("t", "robots", "target"):
-        assert trajectories["interpreters"][key].tobytes() == trajectories["sim"][key].tobytes(), key
+        assert a[key].tobytes() == b[key].tobytes(), key
 
 
 @pytest.mark.slow
