@@ -162,6 +162,11 @@ def safety_acceleration(proximity, theta: float, own_vel, rel_team, x_it, q_dd_d
     gate_t2 = (r_t + c.safety_gate_m) ** 2
     ax, ay = q_dd_d
     hit = hold = False
+    # only a teammate estimated within the farthest return + the gate can match a return
+    # (triangle inequality; a margin for rounding): at 32 robots ~5 of 31 filters (issue 15)
+    reach = max(rho for rho, _ in proximity) + math.sqrt(gate_r2)
+    reach2 = reach * reach * (1.0 + 1e-9) + 1e-9
+    near = [row for row in rel_team if row[0] * row[0] + row[2] * row[2] < reach2]
     for rho, psi in proximity:  # every return (how far one can act depends on its v_c)
         px, py = rho * math.cos(psi), rho * math.sin(psi)
         u = px * ct + py * st  # the return in body axes
@@ -182,7 +187,7 @@ def safety_acceleration(proximity, theta: float, own_vel, rel_team, x_it, q_dd_d
         # conservative match when several are near), else a body at rest
         own_n = own_vel[0] * nx + own_vel[1] * ny
         vc = None
-        for row in rel_team:
+        for row in near:
             dx, dy = row[0] - px, row[2] - py
             if dx * dx + dy * dy < gate_r2:
                 vj = -(row[1] * nx + row[3] * ny)

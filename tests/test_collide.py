@@ -242,6 +242,39 @@ def test_proximity_noise_has_the_documented_sigma():
     assert abs(np.mean(draws[:, 0]) - 3.0) < 4 * sig.sigma_prox_R / math.sqrt(2000)
 
 
+def test_proximity_in_numpy_returns_the_same_floats_as_pair_by_pair(monkeypatch):
+    """World._proximity's numpy path (from PROXIMITY_NUMPY_MIN_ROBOTS robots, issue 15) against
+    the pair-by-pair one: the same returns, equal as floats, over random crowds of 2-40 cars
+    with the target among them."""
+    from world import core
+
+    rng = np.random.default_rng(11)
+    returns = 0
+    for _ in range(60):
+        n = int(rng.integers(2, 41))
+        w = World(Scenario(run=RunParams(robots=n)))
+        span = rng.uniform(2.0, 15.0)
+        for i in range(n):
+            w.add_robot(i, np.array([rng.uniform(-span, span), 0.0, rng.uniform(-span, span), 0.0,
+                                     rng.uniform(-7.0, 7.0), 0.0, 0.0, 0.0]))
+        w.target = np.array([rng.uniform(-span, span), 0.0, rng.uniform(-span, span), 0.0])
+        ids = w.ids()
+        states = [w.robots[i].tolist() for i in ids]
+        R_p = w.sc.sensors.proximity_radius_m
+        scalar = w._proximity_pairs(ids, states, R_p)
+        assert w._proximity_pairs_numpy(ids, states, R_p) == scalar
+        returns += sum(map(len, scalar.values()))
+        twin = World(w.sc)  # the same generators: the noisy returns must agree too
+        for i in ids:
+            twin.add_robot(i, w.robots[i].copy())
+        twin.target = w.target.copy()
+        monkeypatch.setattr(core, "PROXIMITY_NUMPY_MIN_ROBOTS", 2)
+        fast = w._proximity()
+        monkeypatch.setattr(core, "PROXIMITY_NUMPY_MIN_ROBOTS", 10**9)
+        assert twin._proximity() == fast
+    assert returns > 1000  # the crowds were crowded
+
+
 # ------------------------------------------------------------------------------ safety layer
 
 
@@ -408,3 +441,25 @@ def test_contact_and_sensing_in_lockstep_hunt_up_equal_hunt_sim_bit_for_bit(tmp_
     assert s_up["collisions"] == s_sim["collisions"] == s_rep["collisions"]
     assert s_up["min_clearance_m"] == s_sim["min_clearance_m"] == s_rep["min_clearance_m"]
     assert "contact at t = 1.25 s: robot 0 and robot 1 touched" in up.stderr()
+
+
+def test_the_safety_layer_ignores_only_teammates_no_return_can_match():
+    """safety_acceleration looks for a return's body only among the teammates estimated within
+    the farthest return + the gate (issue 15): one just inside that reach, closing fast at the
+    farthest return, still sets its closing speed; one just beyond changes nothing, to the bit."""
+    c, r = ControlParams(), RobotParams()
+    prox = ((3.9, 0.3), (1.6, -1.0))
+    gate = math.hypot(r.d, 0.5 * r.width_m) + c.safety_gate_m
+    ux, uy = math.cos(0.3), math.sin(0.3)  # towards the farthest return
+
+    def mate(dist, speed=5.0):  # a teammate dist beyond the farthest return, closing at speed
+        return [(3.9 + dist) * ux, -speed * ux, (3.9 + dist) * uy, -speed * uy]
+
+    args = (0.2, (0.5, 0.1))
+    law = (0.3, -0.2)
+    alone = control.safety_acceleration(prox, *args, [], None, law, c, r, R)
+    inside = control.safety_acceleration(prox, *args, [mate(gate - 1e-6)], None, law, c, r, R)
+    beyond = control.safety_acceleration(prox, *args, [mate(gate + 1e-6)], None, law, c, r, R)
+    assert alone == beyond
+    assert inside is not None and inside != alone
+    assert inside[2]  # closing at 5 m/s from 3.4 m: inside the stopping distance, hold

@@ -36,6 +36,7 @@ KEY_SPAWN = 2
 KEY_RADIO = 3  # radio faults: packet-loss draws, per receiver
 KEY_PROXIMITY = 4  # proximity sensor noise, per robot (its own stream: no other draw moves)
 RADIO_NUMPY_MIN_PAIRS = 42  # (receiver, sender) pairs from which World.radio works in numpy (7 robots)
+PROXIMITY_NUMPY_MIN_ROBOTS = 8  # robots from which World._proximity finds its pairs in numpy
 
 
 def generator(seed: int, *key: int) -> np.random.Generator:
@@ -179,14 +180,40 @@ class World:
         """The proximity sensor at t_k: per robot, (range, bearing) of the nearest point of
         every other body's footprint whose distance from the robot's centre is at most
         sensors.proximity_radius_m, nearest first; range and bearing noise drawn from the
-        robot's own proximity generator, 2 normals per body seen (none when nothing is near)."""
+        robot's own proximity generator, 2 normals per body seen (none when nothing is near).
+
+        From PROXIMITY_NUMPY_MIN_ROBOTS robots on the pairs are found and their nearest points
+        computed in numpy (`_proximity_pairs_numpy`: the same IEEE operations, the same
+        numbers); below, pair by pair (`_proximity_pairs`)."""
         s = self.sc.sensors
         R = s.proximity_radius_m
-        hl, hw, r_t = self.hl, self.hw, self.r_t
-        T = self.target.tolist()
-        tx, ty = T[0], T[2]
         ids = self.ids()
         states = [self.robots[i].tolist() for i in ids]
+        if len(ids) >= PROXIMITY_NUMPY_MIN_ROBOTS:
+            seen = self._proximity_pairs_numpy(ids, states, R)
+        else:
+            seen = self._proximity_pairs(ids, states, R)
+        T = self.target.tolist()
+        tx, ty, r_t = T[0], T[2], self.r_t
+        for a, Xa in enumerate(states):
+            dx, dy = tx - Xa[0], ty - Xa[2]
+            if abs(dx) <= R + r_t and abs(dy) <= R + r_t:
+                dc = math.hypot(dx, dy)
+                if dc - r_t <= R:
+                    seen.setdefault(ids[a], []).append((max(dc - r_t, 0.0), math.atan2(dy, dx)))
+        out = {}
+        for i in sorted(seen):
+            ret = sorted(seen[i])
+            w = self.rng_prox[i].standard_normal(2 * len(ret)).tolist()
+            out[i] = tuple(
+                (max(0.0, rho + s.sigma_prox_R * w[2 * k]), psi + s.sigma_prox_psi * w[2 * k + 1])
+                for k, (rho, psi) in enumerate(ret)
+            )
+        return out
+
+    def _proximity_pairs(self, ids, states, R) -> dict[int, list[tuple[float, float]]]:
+        """The robot-robot returns of `_proximity` (true range, bearing; unsorted), pair by pair."""
+        hl, hw = self.hl, self.hw
         reach = R + self.rc  # a car whose centre is farther than this (per axis) is out of range
         seen: dict[int, list] = {}
         n = len(ids)
@@ -203,20 +230,41 @@ class World:
                     rho = math.hypot(qx - x, qy - y)
                     if rho <= R:
                         seen.setdefault(i, []).append((rho, math.atan2(qy - y, qx - x)))
-            dx, dy = tx - xa, ty - ya
-            if abs(dx) <= R + r_t and abs(dy) <= R + r_t:
-                dc = math.hypot(dx, dy)
-                if dc - r_t <= R:
-                    seen.setdefault(ids[a], []).append((max(dc - r_t, 0.0), math.atan2(dy, dx)))
-        out = {}
-        for i in sorted(seen):
-            ret = sorted(seen[i])
-            w = self.rng_prox[i].standard_normal(2 * len(ret)).tolist()
-            out[i] = tuple(
-                (max(0.0, rho + s.sigma_prox_R * w[2 * k]), psi + s.sigma_prox_psi * w[2 * k + 1])
-                for k, (rho, psi) in enumerate(ret)
-            )
-        return out
+        return seen
+
+    def _proximity_pairs_numpy(self, ids, states, R) -> dict[int, list[tuple[float, float]]]:
+        """`_proximity_pairs` over all pairs at once (issue 15: 1.6 ms a tick at 32 robots in
+        a ring). Only IEEE +, -, *, min and max run in numpy, exactly as collide.nearest_point_rect
+        does them on floats; cos, sin, hypot and atan2 stay math's: the returns are the same
+        floats in the same order (tests/test_collide.py compares the two)."""
+        hl, hw = self.hl, self.hw
+        reach = R + self.rc
+        n = len(ids)
+        X = np.array(states)
+        x, y = X[:, 0], X[:, 2]
+        c = np.array([math.cos(th) for th in X[:, 4].tolist()])
+        sn = np.array([math.sin(th) for th in X[:, 4].tolist()])
+        a_idx, b_idx = np.triu_indices(n, 1)
+        near = (np.abs(x[b_idx] - x[a_idx]) <= reach) & (np.abs(y[b_idx] - y[a_idx]) <= reach)
+        a_idx, b_idx = a_idx[near], b_idx[near]
+        if not len(a_idx):
+            return {}
+        # both directions of each pair, in the scalar loop's order: observer a sees b, then b sees a
+        obs = np.stack([a_idx, b_idx], axis=1).ravel()
+        car = np.stack([b_idx, a_idx], axis=1).ravel()
+        px, py, cx, cy, cc, ss = x[obs], y[obs], x[car], y[car], c[car], sn[car]
+        dx, dy = px - cx, py - cy
+        u = np.maximum(-hl, np.minimum(hl, dx * cc + dy * ss))
+        w = np.maximum(-hw, np.minimum(hw, dy * cc - dx * ss))
+        gx = (cx + u * cc - w * ss) - px  # nearest point - observer
+        gy = (cy + u * ss + w * cc) - py
+        gx, gy = gx.tolist(), gy.tolist()
+        rho = list(map(math.hypot, gx, gy))
+        seen: dict[int, list] = {}
+        for o, r, ex, ey in zip(obs.tolist(), rho, gx, gy):
+            if r <= R:
+                seen.setdefault(ids[o], []).append((r, math.atan2(ey, ex)))
+        return seen
 
     def radio(self, radios: list[Radio]) -> None:
         """The medium: each broadcast of tick k reaches every other live robot, measured on
