@@ -19,6 +19,10 @@ from tools.metrics import summarize
 from tools.scenario_files import load_scenario
 from tools.sim import run
 
+# the paper's point robots: bodies pass through each other, no proximity sensor, no safety
+# layer, no ring slide (docs/PAPER.md rows 26-29)
+BODIES_OFF = ["contact.response=none", "sensors.proximity_radius_m=0.0", "control.safety=false",
+              "control.ring_slide=0.0"]
 # (label, --set overrides selecting the literal paper reading)
 LITERAL = [
     ("default (ours)", []),
@@ -34,10 +38,13 @@ LITERAL = [
     ("gains of the Section 8 sentence", [
         "control.kp_t_far=3.0", "control.kd_t_far=3.0", "control.kp_t_near=0.5", "control.kd_t_near=4.0",
     ]),
+    ("ring_slide = 0 (row 29 off)", ["control.ring_slide=0"]),
+    ("safety = false (row 28 off)", ["control.safety=false"]),
+    ("points (rows 26-29 off)", BODIES_OFF),
     ("all literal (safe set)", [
         "control.steering_law=paper", "control.spacing=fixed", "control.hunt_slack=1.0",
         "estimator.teammate_accel_noise=0.0", "control.tau2_with_saturated_tau1=false",
-        "control.spring_accel_max=none",
+        "control.spring_accel_max=none", *BODIES_OFF,
     ]),
 ]
 
@@ -55,7 +62,7 @@ def one(job):
 def _worst(rows, mode):
     errs = [r for r in rows if "error" in r]
     if errs:
-        return f"| failed: {errs[0]['error'][:40]} |" + " |" * 6
+        return f"| failed: {errs[0]['error'][:40]} |" + " |" * 7
     R_t = 5.0
     dev = max(
         max(abs(d - R_t) for d in r["distance_to_target_m"]["per_robot_mean"] if d is not None) for r in rows
@@ -67,7 +74,9 @@ def _worst(rows, mode):
     rev = max(r["reversing_fraction_window"] for r in rows)
     rr = max(r["rmse"]["robot_robot_position_m"] for r in rows)
     rt = max(r["rmse"]["robot_target_position_m"] for r in rows)
-    return f"| {dev:.2f} | {enc:.3f} | {gap:.2f} | {mind:.2f} | {sat:.3f} | {rev:.3f} | {rr:.3f} | {rt:.3f} |"
+    contacts = sum(len(r.get("collisions", ())) for r in rows)
+    return (f"| {dev:.2f} | {enc:.3f} | {gap:.2f} | {mind:.2f} | {sat:.3f} | {rev:.3f} | {rr:.3f} | {rt:.3f} "
+            f"| {contacts} |")
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -96,8 +105,8 @@ def main(argv=None) -> int:
         table.setdefault((label, mode), []).append(s)
     print(f"worst case over seeds {seeds[0]}..{seeds[-1]}; distances in m", file=sys.stderr)
     print("| reading | mode | max abs(mean d - R_t) | enc. error | gap ratio | min robot dist | "
-          "tau1 sat. (window) | reversing | RMSE r-r | RMSE r-t |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "tau1 sat. (window) | reversing | RMSE r-r | RMSE r-t | contacts (all seeds) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for label, _ in configs:
         for mode in modes:
             print(f"| {label} | {mode} " + _worst(table[(label, mode)], mode))
