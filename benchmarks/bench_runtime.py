@@ -7,7 +7,11 @@
 2. lockstep ticks/s for N = 4, 8, 16, 32, 48 robots vs the transport floor (echo agents, no math,
    benchmarks.echo_floor) with the same N;
 3. realtime clock at 20 Hz for N = 4, 8, 16, 32, 48: fraction of late commands and control-loop
-   latency p50/p99 (world sends sense -> receives actuate).
+   latency p50/p99 (world sends sense -> receives actuate);
+4. (`--parts cpu`, not in the default set) CPU per tick of every process of a lockstep and a
+   realtime run, by kind (agents, world, router, launcher), over CPU_WINDOW_S of its steady
+   state, from /proc: what the ticks/s and latencies above are made of, and a measure that
+   moves less than they do with this host's speed.
 wall times are the world's tick loop (Stats.wall_s), without process start-up.
 """
 
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import time
@@ -49,12 +54,13 @@ def main(argv=None) -> int:
     ap.add_argument("--sizes", default="4,8,16,32,48", help="robot counts (default: 4,8,16,32,48)")
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
     ap.add_argument("--parts", default="lockstep,floor,realtime",
-                    help="which of the three to run, comma-separated (default: all: lockstep,floor,realtime)")
+                    help="which to run, comma-separated (default: lockstep,floor,realtime; also: cpu)")
     args = ap.parse_args(argv)
     sizes = [int(x) for x in args.sizes.split(",")]
     parts = set(args.parts.split(","))
-    if not parts <= {"lockstep", "floor", "realtime"}:
-        ap.error(f"--parts: unknown part(s) {sorted(parts - {'lockstep', 'floor', 'realtime'})}")
+    known = {"lockstep", "floor", "realtime", "cpu"}
+    if not parts <= known:
+        ap.error(f"--parts: unknown part(s) {sorted(parts - known)}")
     dur = 30.0 if args.quick else 120.0
     res: dict = {"machine": machine(), "command": " ".join(["python3 -m benchmarks.bench_runtime", *(argv or sys.argv[1:])])}
 
@@ -64,6 +70,8 @@ def main(argv=None) -> int:
         vs_floor(res, sizes, args.quick)
     if "realtime" in parts:
         realtime(res, sizes, args.quick)
+    if "cpu" in parts:
+        cpu_per_tick(res, sizes, args.quick)
     print(json.dumps(res, indent=1))
     if args.json:
         with open(args.json, "w") as f:
@@ -120,6 +128,102 @@ def realtime(res: dict, sizes: list[int], quick: bool) -> None:
         rt_rows.append(row)
         print(json.dumps(row), file=sys.stderr)
     res["realtime_20hz"] = rt_rows
+
+
+CPU_WINDOW_S = 10.0  # s of steady state the CPU counters are read over (5 s with --quick)
+CPU_SETTLE_S = 3.0  # s after the last agent appeared before the window opens
+
+
+def _descendants(root: int) -> dict[int, tuple[str, int]]:
+    """pid -> (kind, utime + stime in clock ticks) of every live descendant of `root` and of
+    root itself (the launcher). Kinds by process name: hunt-agent, hunt-agent-srv, or the
+    `tools <verb>` of the command line."""
+    kids: dict[int, list[int]] = {}
+    info: dict[int, tuple[str, int]] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        try:
+            with open(f"/proc/{d}/stat") as f:
+                stat = f.read()
+            with open(f"/proc/{d}/cmdline", "rb") as f:
+                cmd = f.read().split(b"\0")
+        except OSError:
+            continue
+        comm = stat[stat.index("(") + 1:stat.rindex(")")]
+        fields = stat[stat.rindex(")") + 2:].split()
+        kids.setdefault(int(fields[1]), []).append(int(d))
+        if comm in ("hunt-agent", "hunt-agent-srv"):
+            kind = "agent" if comm == "hunt-agent" else "agent-server"
+        else:
+            words = [w.decode(errors="replace") for w in cmd]
+            if "tools" in words[:-1]:
+                verb = words[words.index("tools") + 1]
+            elif any("resource_tracker" in w for w in words):
+                verb = "resource-tracker"  # multiprocessing's, beside the agents' fork server
+            else:
+                verb = comm
+            kind = {"up": "launcher"}.get(verb, verb)
+        info[int(d)] = (kind, int(fields[11]) + int(fields[12]))
+    out, todo = {}, [root]
+    while todo:
+        pid = todo.pop()
+        if pid in info:
+            out[pid] = info[pid]
+        todo.extend(kids.get(pid, ()))
+    return out
+
+
+def cpu_run(robots: int, duration: float, clock: str, window_s: float) -> dict:
+    """CPU ms per tick by process kind over `window_s` of a run's steady state."""
+    cmd = [sys.executable, "-m", "tools", "up", "hunt", "--robots", str(robots), "--duration", str(duration),
+           "--clock", clock, "--json", "--no-record"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    hz = os.sysconf("SC_CLK_TCK")
+    seen_all = None
+    deadline = time.monotonic() + 120
+    while seen_all is None and time.monotonic() < deadline and p.poll() is None:
+        if sum(1 for k, _ in _descendants(p.pid).values() if k == "agent") >= robots:
+            seen_all = time.monotonic()
+        time.sleep(0.1)
+    time.sleep(CPU_SETTLE_S)
+    a, t_a = _descendants(p.pid), time.monotonic()
+    time.sleep(window_s)
+    b, t_b = _descendants(p.pid), time.monotonic()
+    out, err = p.communicate(timeout=900)
+    if p.returncode != 0:
+        raise SystemExit(f"hunt up failed ({p.returncode}):\n{err[-2000:]}")
+    r = json.loads(out)
+    ticks_total = round(duration / 0.05) + 1
+    if b.keys() - a.keys() or len(b) < robots + 3:
+        raise SystemExit(f"cpu: the window of {window_s:g} s did not fall inside the run "
+                         f"({len(b)} processes at its end); give it a longer --duration")
+    rate = 20.0 if clock == "realtime" else ticks_total / r["wall_s"]
+    ticks = (t_b - t_a) * rate
+    kinds: dict[str, float] = {}
+    for pid, (kind, cpu) in b.items():
+        kinds[kind] = kinds.get(kind, 0.0) + (cpu - a[pid][1]) / hz
+    n_agents = sum(1 for k, _ in b.values() if k == "agent")
+    row = {"robots": robots, "clock": clock, "ticks_in_window": round(ticks),
+           "ms_per_tick": {k: round(v / ticks * 1e3, 3) for k, v in sorted(kinds.items())},
+           "total_ms_per_tick": round(sum(kinds.values()) / ticks * 1e3, 3),
+           "agent_ms_per_tick_each": round(kinds.get("agent", 0.0) / ticks * 1e3 / max(1, n_agents), 3),
+           "ticks_per_s": rate, "late": r["messages"]["late"], "latency_ms": r["messages"]["latency_ms"]}
+    return row
+
+
+def cpu_per_tick(res: dict, sizes: list[int], quick: bool) -> None:
+    """4. CPU per tick by process kind, lockstep and realtime 20 Hz."""
+    window = CPU_WINDOW_S / 2 if quick else CPU_WINDOW_S
+    rows = []
+    for n in sizes:
+        # lockstep: long enough for start-up + settle + window at ~1600 / N ticks/s on 2 cores
+        lock_s = max(60.0, 0.05 * (window + 3 * CPU_SETTLE_S) * 3200.0 / n)
+        for clock, dur in (("lockstep", lock_s), ("realtime", window + 3 * CPU_SETTLE_S + 2.0)):
+            row = cpu_run(n, dur, clock, window)
+            rows.append(row)
+            print(json.dumps(row), file=sys.stderr)
+    res["cpu_per_tick"] = rows
 
 
 if __name__ == "__main__":
