@@ -24,7 +24,7 @@ import subprocess
 import sys
 import time
 
-from benchmarks._machine import machine
+from benchmarks._machine import machine, processes
 
 
 def hunt_up(robots: int, duration: float, clock: str, extra=()) -> dict:
@@ -140,31 +140,18 @@ def _descendants(root: int) -> dict[int, tuple[str, int]]:
     `tools <verb>` of the command line."""
     kids: dict[int, list[int]] = {}
     info: dict[int, tuple[str, int]] = {}
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            with open(f"/proc/{d}/stat") as f:
-                stat = f.read()
-            with open(f"/proc/{d}/cmdline", "rb") as f:
-                cmd = f.read().split(b"\0")
-        except OSError:
-            continue
-        comm = stat[stat.index("(") + 1:stat.rindex(")")]
-        fields = stat[stat.rindex(")") + 2:].split()
-        kids.setdefault(int(fields[1]), []).append(int(d))
+    for pid, proc in processes().items():
+        kids.setdefault(proc["ppid"], []).append(pid)
+        comm, words = proc["comm"], proc["argv"]
         if comm in ("hunt-agent", "hunt-agent-srv"):
             kind = "agent" if comm == "hunt-agent" else "agent-server"
+        elif "tools" in words[:-1]:
+            kind = {"up": "launcher"}.get(words[words.index("tools") + 1], words[words.index("tools") + 1])
+        elif any("resource_tracker" in w for w in words):
+            kind = "resource-tracker"  # multiprocessing's, beside the agents' fork server
         else:
-            words = [w.decode(errors="replace") for w in cmd]
-            if "tools" in words[:-1]:
-                verb = words[words.index("tools") + 1]
-            elif any("resource_tracker" in w for w in words):
-                verb = "resource-tracker"  # multiprocessing's, beside the agents' fork server
-            else:
-                verb = comm
-            kind = {"up": "launcher"}.get(verb, verb)
-        info[int(d)] = (kind, int(fields[11]) + int(fields[12]))
+            kind = comm
+        info[pid] = (kind, proc["cpu_ticks"])
     out, todo = {}, [root]
     while todo:
         pid = todo.pop()

@@ -18,14 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import subprocess
 import sys
 import threading
 import time
 
-from benchmarks._machine import machine
+from benchmarks._machine import machine, processes
 
 GROWTH_LIMIT = 0.10  # issue 6: at most +10 % resident memory after the first minute
 LATE_BUDGET = 0.001  # fraction of robot-ticks late, 8 robots at 20 Hz on 2 cores (docs/BENCHMARKS.md)
@@ -45,26 +44,17 @@ def rss_kb(pid: int) -> int | None:
 def children_of(ppid: int) -> dict[int, str]:
     """pid -> a name (router, world, agent-<id>, recorder, ...) of every child of ppid."""
     out = {}
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
+    for pid, proc in processes().items():
+        if proc["ppid"] != ppid:
             continue
-        try:
-            with open(f"/proc/{d}/stat") as f:
-                stat = f.read()
-            parent = int(stat.rsplit(")", 1)[1].split()[1])
-            if parent != ppid:
-                continue
-            with open(f"/proc/{d}/cmdline", "rb") as f:
-                argv = f.read().decode(errors="replace").split("\0")
-        except (OSError, ValueError, IndexError):
-            continue
+        argv = proc["argv"]
         name = "?"
         if "tools" in argv:
             i = argv.index("tools")
             name = argv[i + 1] if i + 1 < len(argv) else "?"
             if name == "agent" and "--id" in argv:
                 name = f"agent-{argv[argv.index('--id') + 1]}"
-        out[int(d)] = name
+        out[pid] = name
     return out
 
 
