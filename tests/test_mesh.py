@@ -345,5 +345,9 @@ def test_a_cut_between_the_hosts_is_ridden_out_and_membership_says_what_happened
         lines = [M.decode_message(m) for m in recording.messages([f"hunt/{run}/log/router", f"hunt/{run}/log/world"])]
     texts = [ln.text for ln in lines]
     assert any(t.startswith("lost the link to router") for t in texts), texts
-    assert sum(t.startswith("linked to router") for t in texts) >= 2, texts  # A's: at start and after the cut
+    # after the cut both routers say the link is back: A's line is local to the recorder, B's
+    # crosses the re-made link (published LINK_ANNOUNCE_DELAY_S late, once A's subscribers are
+    # declared over it); the lines of the first link predate the recorder
+    relinked = {ln.source for ln in lines if ln.text.startswith("linked to router")}
+    assert len(relinked) == 2, texts
     assert sum("its liveliness token vanished" in t for t in texts) == 3, texts  # 2, 3 (the cut), 3 (the kill)

@@ -37,6 +37,9 @@ MESH_LEASE_MS = 4000  # ms, lease a mesh router announces (zenoh: 10000): its li
 # within ~4 s (robots behind it leave, then re-join once it is back) rather than racing the
 # restore; its clients detect a dead router as fast (keep-alives every lease / 4 = 1 s)
 LINK_POLL_S = 0.5  # s, how often the router looks at its links to other routers (for its log)
+# s a new link's line waits before it is published (stderr says it at once): the other side's
+# subscribers (a recorder over there) are declared over the link only just after it is up
+LINK_ANNOUNCE_DELAY_S = 1.0
 
 
 def auth_settings(dictionary: str, run: str) -> dict[str, str]:
@@ -81,20 +84,28 @@ class LinkLog:
     """Prints each link to another router that comes up or goes (the mesh). With a run name
     (--run NAME, not '*') it also publishes the line on hunt/NAME/log/router, so the recordings
     say when the hosts were apart (a recorder on the far side hears it once the link is back
-    only if it is this router's)."""
+    only if it is this router's). A new link's line is published LINK_ANNOUNCE_DELAY_S after
+    it was seen, so that it reaches the subscribers behind that link too."""
 
     def __init__(self, session, run: str | None = None):
         self.session, self.known, self.seq = session, set(), 0
         self.run = run if run and "*" not in run else None
+        self._later: list[tuple[float, str, str]] = []  # (when, level, text) still to publish
         try:
             self.me = str(session.info.zid())
         except Exception:
             self.me = "?"
 
-    def _say(self, level: str, text: str) -> None:
+    def _say(self, level: str, text: str, delay_s: float = 0.0) -> None:
         print(f"[router] {text}", file=sys.stderr, flush=True)
         if self.run is None:
             return
+        if delay_s > 0.0:
+            self._later.append((time.monotonic() + delay_s, level, text))
+        else:
+            self._publish(level, text)
+
+    def _publish(self, level: str, text: str) -> None:
         from agent import protocol as P
 
         self.seq += 1
@@ -105,12 +116,18 @@ class LinkLog:
             pass
 
     def poll(self) -> None:
+        if self._later:
+            t = time.monotonic()
+            due = [x for x in self._later if x[0] <= t]
+            self._later = [x for x in self._later if x[0] > t]
+            for _, level, text in due:
+                self._publish(level, text)
         try:
             now = {str(z) for z in self.session.info.routers_zid()}
         except Exception:  # a closing session
             return
         for z in sorted(now - self.known):
-            self._say("info", f"linked to router {z}")
+            self._say("info", f"linked to router {z}", LINK_ANNOUNCE_DELAY_S)
         for z in sorted(self.known - now):
             self._say("warning", f"lost the link to router {z} (retrying while it is away)")
         self.known = now
