@@ -164,7 +164,7 @@ def safety_acceleration(proximity, theta: float, own_vel, rel_team, x_it, q_dd_d
     hit = hold = False
     # only a teammate estimated within the farthest return + the gate can match a return
     # (triangle inequality; a margin for rounding): at 32 robots ~5 of 31 filters (issue 15)
-    reach = max(rho for rho, _ in proximity) + math.sqrt(gate_r2)
+    reach = max((rho for rho, _ in proximity), default=0.0) + math.sqrt(gate_r2)
     reach2 = reach * reach * (1.0 + 1e-9) + 1e-9
     near = [row for row in rel_team if row[0] * row[0] + row[2] * row[2] < reach2]
     for rho, psi in proximity:  # every return (how far one can act depends on its v_c)

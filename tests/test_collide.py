@@ -462,4 +462,5 @@ def test_the_safety_layer_ignores_only_teammates_no_return_can_match():
     beyond = control.safety_acceleration(prox, *args, [mate(gate + 1e-6)], None, law, c, r, R)
     assert alone == beyond
     assert inside is not None and inside != alone
+    assert control.safety_acceleration((), *args, [mate(0.0)], None, law, c, r, R) is None  # no return
     assert inside[2]  # closing at 5 m/s from 3.4 m: inside the stopping distance, hold

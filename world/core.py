@@ -233,8 +233,8 @@ class World:
         return seen
 
     def _proximity_pairs_numpy(self, ids, states, R) -> dict[int, list[tuple[float, float]]]:
-        """`_proximity_pairs` over all pairs at once (issue 15: 1.6 ms a tick at 32 robots in
-        a ring). Only IEEE +, -, *, min and max run in numpy, exactly as collide.nearest_point_rect
+        """`_proximity_pairs` over all pairs at once (issue 15: `_proximity` took 1.6 ms a tick
+        in a 32-robot hunt pair by pair, 0.83 ms so). Only IEEE +, -, *, min and max run in numpy, exactly as collide.nearest_point_rect
         does them on floats; cos, sin, hypot and atan2 stay math's: the returns are the same
         floats in the same order (tests/test_collide.py compares the two)."""
         hl, hw = self.hl, self.hw
