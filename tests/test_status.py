@@ -178,3 +178,19 @@ def test_hunt_sim_status_line_on_a_terminal_and_quiet():
     raw, _, rc = on_pty("sim", "follow", "--robots", "2", "--duration", "30", "--json", "--quiet")
     assert rc == 0
     assert ERASE not in raw and "t=" not in raw.replace('"t_s"', "")
+
+
+def test_hunt_writes_each_line_whole_even_unbuffered():
+    """The children of `hunt up` share one pipe to the launcher's stderr (the relay above). Run
+    unbuffered (PYTHONUNBUFFERED=1, as CI machines often are), print() writes a line's text and
+    its newline as two writes, and two processes ending at once can splice their lines (the
+    likely cause of the pty test above once missing the world's "done" line in a local CI run:
+    the world and the agents log "done" at the same moment). `hunt`'s main makes
+    stdout and stderr line-buffered, so a line leaves in one write."""
+    code = ("import sys\nfrom tools.cli import main\nmain(['--help'])\n"
+            "print(sys.stderr.write_through, sys.stderr.line_buffering, sys.stdout.write_through, "
+            "sys.stdout.line_buffering)")
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[-4:] == ["False", "True", "False", "True"], out.stdout[-300:]

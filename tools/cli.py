@@ -1016,7 +1016,21 @@ def cmd_credentials(args: argparse.Namespace) -> int:
     return 0
 
 
+def whole_lines(stream) -> None:
+    """Make each print() to `stream` one write(2) of the whole line. Unbuffered (PYTHONUNBUFFERED,
+    `python -u`), print writes its text and its newline as two writes, and the children of `hunt
+    up`, which share one pipe to the launcher's stderr, can then splice each other's lines (at a
+    run's end the world and every agent log "done" at once). Line-buffered, a line up to the
+    buffer's size leaves in one write, whole (a pipe keeps writes of up to 4096 bytes whole)."""
+    try:
+        stream.reconfigure(line_buffering=True, write_through=False)
+    except (AttributeError, ValueError, OSError):  # not a TextIOWrapper (a test's capture), closed
+        pass
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    whole_lines(sys.stdout)
+    whole_lines(sys.stderr)
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
