@@ -146,7 +146,8 @@ def _descendants(root: int) -> dict[int, tuple[str, int]]:
         if comm in ("hunt-agent", "hunt-agent-srv"):
             kind = "agent" if comm == "hunt-agent" else "agent-server"
         elif "tools" in words[:-1]:
-            kind = {"up": "launcher"}.get(words[words.index("tools") + 1], words[words.index("tools") + 1])
+            verb = words[words.index("tools") + 1]
+            kind = "launcher" if verb == "up" else verb
         elif any("resource_tracker" in w for w in words):
             kind = "resource-tracker"  # multiprocessing's, beside the agents' fork server
         else:
@@ -167,11 +168,10 @@ def cpu_run(robots: int, duration: float, clock: str, window_s: float) -> dict:
            "--clock", clock, "--json", "--no-record"]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     hz = os.sysconf("SC_CLK_TCK")
-    seen_all = None
-    deadline = time.monotonic() + 120
-    while seen_all is None and time.monotonic() < deadline and p.poll() is None:
+    deadline = time.monotonic() + 120  # every agent started (else the window check below says so)
+    while time.monotonic() < deadline and p.poll() is None:
         if sum(1 for k, _ in _descendants(p.pid).values() if k == "agent") >= robots:
-            seen_all = time.monotonic()
+            break
         time.sleep(0.1)
     time.sleep(CPU_SETTLE_S)
     a, t_a = _descendants(p.pid), time.monotonic()
@@ -204,7 +204,7 @@ def cpu_per_tick(res: dict, sizes: list[int], quick: bool) -> None:
     window = CPU_WINDOW_S / 2 if quick else CPU_WINDOW_S
     rows = []
     for n in sizes:
-        # lockstep: long enough for start-up + settle + window at ~1600 / N ticks/s on 2 cores
+        # lockstep: start-up + settle + window twice over at ~1600 / N ticks/s on 2 cores
         lock_s = max(60.0, 0.05 * (window + 3 * CPU_SETTLE_S) * 3200.0 / n)
         for clock, dur in (("lockstep", lock_s), ("realtime", window + 3 * CPU_SETTLE_S + 2.0)):
             row = cpu_run(n, dur, clock, window)
