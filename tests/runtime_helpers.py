@@ -35,15 +35,18 @@ POLL_S = 0.02  # s, polling period of every wait loop
 ROUTER_UP_TIMEOUT_S = 15.0  # s, until `hunt router` accepts TCP connections
 
 
-def wait_for(predicate: Callable[[], object], timeout_s: float, what: str, poll_s: float = POLL_S):
-    """Poll `predicate` until it returns something truthy; fail naming `what` on timeout."""
+def wait_for(predicate: Callable[[], object], timeout_s: float, what: str, poll_s: float = POLL_S,
+             detail: Callable[[], str] | None = None):
+    """Poll `predicate` until it returns something truthy; fail naming `what` on timeout (and
+    with `detail()`, e.g. the stderr of the processes involved, when given)."""
     t_end = time.monotonic() + timeout_s
     while True:
         value = predicate()
         if value:
             return value
         if time.monotonic() > t_end:
-            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
+            more = f"\n{detail()}" if detail is not None else ""
+            raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}{more}")
         time.sleep(poll_s)
 
 

@@ -230,7 +230,9 @@ OVERSIZE = 50  # puts over the size bound
 
 def test_the_router_counts_exactly_what_its_bounds_cut(procs, run_name):
     """Every put the bounds cut is counted once: sent - received == size cuts + rate cuts,
-    per family, as the router's final report says."""
+    per family, as the router's final report says. The first cut is reported while the run
+    goes on (on stderr and the run's log key), and the rest of the burst not line by line:
+    one report within L.REPORT_S."""
     from tools import limits as L
 
     run = run_name
@@ -282,3 +284,6 @@ def test_the_router_counts_exactly_what_its_bounds_cut(procs, run_name):
     assert rate_cut.get("actuate", 0) == 2 * BURST - got["actuate"], (rate_cut, got)
     assert set(rate_cut) == {"actuate"}, rate_cut
     assert int(m.group(1)) == OVERSIZE + sum(rate_cut.values())
+    so_far = re.findall(r"\[router\] cut \d+ message\(s\) of run '[^']+' so far", router.stderr())
+    assert len(so_far) == 1, router.stderr()  # the test's puts take far less than L.REPORT_S
+    assert got.get("log") == 1, got  # ... and that report reached the run's subscribers

@@ -54,6 +54,7 @@ from tests.runtime_helpers import (
 )
 from tools.launcher import Collector, runlog_from_messages
 from tools.scenario_files import load_scenario
+from tests.warm_agent import READY as WARM_READY
 from tools.sim import run as sim_run
 
 # ----------------------------------------------------------------------------- constants
@@ -206,21 +207,31 @@ def test_robots_join_and_leave_a_running_world(procs, endpoint, session, run_nam
         session.declare_subscriber(P.key_world(run, "stats"), stats.on_stats),
     ]
     duration = 40.0
+    # the newcomer is warm (imports and kernels loaded, as `hunt up` forks a joiner from its
+    # warm server) and asks to join only on SIGUSR1: a cold interpreter's 1-3 s of imports
+    # (more under CI load) let the lockstep world run past its 40 s before the join (CI, once)
+    newcomer = procs.start("agent3", *agent_args(run, ep)[1:], module="tests.warm_agent")
     world = procs.start("world", *world_args(run, ep, "--robots", "3", "--duration", str(duration),
                                               "--clock", "lockstep"))
     first = {i: procs.start(f"agent{i}", *agent_args(run, ep, "--id", str(i))) for i in range(3)}
+    wait_for(lambda: WARM_READY in newcomer.stdout() or newcomer.poll() is not None, JOIN_TIMEOUT_S,
+             "the warm newcomer to be ready", detail=lambda: newcomer.stderr()[-3000:])
+    assert newcomer.poll() is None, newcomer.stderr()[-3000:]
     watch.wait_until(lambda c: c.state == "running" and c.t_s >= JOIN_NEWCOMER_AT_S, RUN_TIMEOUT_S,
                      f"the clock to pass {JOIN_NEWCOMER_AT_S} s")
     t_newcomer = watch.latest().t_s
-    newcomer = procs.start("agent3", *agent_args(run, ep))
-    wait_for(lambda: (3, "join") in event_wall, JOIN_TIMEOUT_S, "the 4th agent's join event")
-    join_wall_s = event_wall[(3, "join")] - newcomer.t_start
+    newcomer.signal(signal.SIGUSR1)
+    go_wall = time.monotonic()
+    wait_for(lambda: (3, "join") in event_wall, JOIN_TIMEOUT_S, "the 4th agent's join event",
+             detail=lambda: f"newcomer's stderr:\n{newcomer.stderr()[-3000:]}\nworld's stderr:\n{world.stderr()[-3000:]}")
+    join_wall_s = event_wall[(3, "join")] - go_wall
     watch.wait_until(lambda c: c.t_s >= KILL_AT_S, RUN_TIMEOUT_S, f"the clock to pass {KILL_AT_S} s")
     victim = 1
-    # the simulated time at the kill: the newest truth (tick k-1's truth leaves during tick
-    # k), not the clock, which is published once per simulated second: a lockstep world
-    # running at 20-40x real time is up to a second past its last clock message
-    t_kill = latest_truth_t[0]
+    # the simulated time at the kill, a lower bound: the newest truth the test has (tick k-1's
+    # truth leaves during tick k) or the newest clock, whichever is later. The clock comes once
+    # per simulated second (a lockstep world at 20-40x real time is up to a second past it);
+    # the truth is a tick or two behind it when this process is slow to read its subscription
+    t_kill = max(latest_truth_t[0], watch.latest().t_s)
     first[victim].signal(signal.SIGKILL)
     kill_wall = time.monotonic()
 
@@ -245,7 +256,7 @@ def test_robots_join_and_leave_a_running_world(procs, endpoint, session, run_nam
     t_leave = leaves[0][0]
     leave_wall_s = event_wall[(victim, "leave")] - kill_wall
     print(f"\n[membership] newcomer started at t = {t_newcomer:.2f} s, joined at t = {joins3[0]:.2f} s "
-          f"({join_wall_s:.2f} s wall after its process started); SIGKILL at t = {t_kill:.2f} s, "
+          f"({join_wall_s:.2f} s wall after it was told to join); SIGKILL at t = {t_kill:.2f} s, "
           f"leave at t = {t_leave:.2f} s ({t_leave - t_kill:.2f} s simulated, {leave_wall_s:.2f} s wall); "
           f"longest clock gap {max(g for g, _ in watch.gaps_s):.2f} s wall; stats {stats.get(P.key_world(run, 'stats'))}")
     assert t_kill >= KILL_AT_S

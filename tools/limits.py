@@ -25,7 +25,8 @@ samples a pass, every DRAIN_S when idle: no thread wakes per message, issue 15; 
 faster than that thread counts for long enough to overrun MONITOR_RING samples is
 undercounted: the counts are then a lower bound); the rate filter acts on ingress (it must be per session), and
 `RateCutTap` counts zenoh's own trace line for each message it drops. Both per run and key
-family: printed by the router every REPORT_S while anything is cut and at its exit, and
+family: printed by the router as soon as something new is cut (at most one report per
+REPORT_S, so a flood makes one line every REPORT_S, not one per message) and at its exit, and
 published as a warning LogLine on hunt/<run>/log/router, which the recorder writes into the
 file (hunt.LogLine and /foxglove/log). zenoh's own drop counters exist only in builds with its
 `stats` feature, which the PyPI wheel lacks (its router/metrics holds the build info alone,
@@ -50,7 +51,8 @@ MAX_ROBOTS = 256  # robots a run may have for the default size bounds (`hunt rou
 DEFAULT_MAX_HZ = 20_000.0  # per robot key and session: 50 us between two actuates
 SIZE_MARGIN = 2.0  # bound = margin x largest legitimate message + slack
 SIZE_SLACK_B = 1024
-REPORT_S = 10.0  # s wall between two reports of the monitor (only when something was cut)
+REPORT_S = 10.0  # s wall, least time between two reports of the monitor (each says something new
+# was cut; the first cut after a quiet spell is reported within a drain pass, ~DRAIN_S)
 MONITOR_RING = 1 << 16  # samples the monitor's subscribers hold between two drains
 DRAIN_S = 0.02  # s between two drains of the monitor's subscribers when they were empty
 DRAIN_BATCH = 1024  # samples per subscriber and pass: the reports come on time under any flood
@@ -229,12 +231,15 @@ class CutMonitor:
         return (f"cut {n} message(s) of run '{run}' {when}: over the size bounds: {part(t['size'])}; "
                 f"over the rate bounds (> {1 / self.min_interval:g} Hz per key): {part(t['rate'])}")
 
-    def report(self, final: bool = False) -> None:
+    def report(self, final: bool = False) -> bool:
+        """Print and publish a line per run with new cuts (every run's with `final`); True when
+        it said anything."""
+        said = False
         for run, t in sorted(self.totals().items()):
             n = sum(t["size"].values()) + sum(t["rate"].values())
             if n == self.reported[run] and not final:
                 continue
-            self.reported[run] = n
+            self.reported[run], said = n, True
             text = self._line(run, t, final)
             print(f"[router] {text}", file=self.out or sys.stderr, flush=True)
             if self.session is None:
@@ -244,14 +249,18 @@ class CutMonitor:
                                  P.encode(P.LogLine("warning", "router", text[:4096]), 0, time.time_ns()))
             except Exception:  # the session is closing: the line above said it
                 pass
+        return said
 
     def _loop(self) -> None:
-        next_report = time.monotonic() + self.report_s
+        # a report is due once something new was cut and REPORT_S passed since the last one: a
+        # short flood is in the run's log (and so in its recording) while the run goes on,
+        # not only at the router's exit, when the recorder may be gone (a fast lockstep run
+        # ends in less than REPORT_S)
+        next_report = time.monotonic()
         while not self.stop.is_set():
             n = self._drain(DRAIN_BATCH)
-            if time.monotonic() >= next_report:
+            if time.monotonic() >= next_report and self.report():
                 next_report = time.monotonic() + self.report_s
-                self.report()
             if not n:
                 self.stop.wait(DRAIN_S)
 
