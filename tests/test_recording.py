@@ -53,6 +53,7 @@ from tests.runtime_helpers import (
     no_traceback,
     wait_for,
 )
+from tests.warm_agent import READY as WARM_READY
 from tools import foxglove as F
 from tools import hunt_pb as HPB
 from tools import mcap_io as M
@@ -949,8 +950,13 @@ def test_joins_and_leaves_while_recording_appear_in_the_file_and_the_report(proc
         world = procs.start("world", "world", "hunt", "--duration", str(MEMBERSHIP_RUN_S), *common,
                             "--clock", "realtime", "--rate", "2")
         agents = {i: procs.start("agent", "agent", "--id", str(i), *common) for i in range(4)}
+        # the 5th agent warm (tests/warm_agent.py: imports done, it joins on SIGUSR1), as `hunt up`
+        # adds one: a cold interpreter's start-up under load is seconds of this run's 20
+        newcomer = procs.start("agent", "--id", "4", *common, module="tests.warm_agent")
+        wait_for(lambda: WARM_READY in newcomer.stdout() or newcomer.poll() is not None, RUN_TIMEOUT_S,
+                 "the warm 5th agent", detail=lambda: newcomer.stderr()[-3000:])
         wait_for(lambda: (c := box.get("clock")) is not None and c.t_s >= JOIN_AT_S, RUN_TIMEOUT_S, "the clock")
-        procs.start("agent", "agent", "--id", "4", *common)
+        newcomer.signal(signal.SIGUSR1)
         wait_for(lambda: 4 in box["clock"].robots and box["clock"].t_s >= LEAVE_AT_S, RUN_TIMEOUT_S,
                  "robot 4 to join and the clock to pass the leave time")
         t_kill = box["clock"].t_s

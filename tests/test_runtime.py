@@ -52,9 +52,9 @@ from tests.runtime_helpers import (
     template,
     wait_for,
 )
+from tests.warm_agent import READY as WARM_READY
 from tools.launcher import Collector, runlog_from_messages
 from tools.scenario_files import load_scenario
-from tests.warm_agent import READY as WARM_READY
 from tools.sim import run as sim_run
 
 # ----------------------------------------------------------------------------- constants
