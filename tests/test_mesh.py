@@ -317,7 +317,10 @@ def test_a_cut_between_the_hosts_is_ridden_out_and_membership_says_what_happened
     agents[4] = hunt_in(procs, b, "agent-4", creds, "robot-4", "agent", "--run", run, *PARTITION_AGENT_ARGS)
     assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
     for i, p in agents.items():
-        assert p.wait(EXIT_TIMEOUT_S) == (-signal.SIGKILL if i == 3 else 0), f"agent {i}: {p.stderr()[-2000:]}"
+        # with the routers' own words: agent 4's join (a query B -> A after the re-link) went
+        # unanswered in CI twice (not reproduced here); zenoh's routing errors would show there
+        assert p.wait(EXIT_TIMEOUT_S) == (-signal.SIGKILL if i == 3 else 0), (
+            f"agent {i}: {p.stderr()[-2000:]}\n--- router-a:\n{ra.stderr()[-1500:]}\n--- router-b:\n{rb.stderr()[-1500:]}")
     assert rec.wait(EXIT_TIMEOUT_S) == 0, rec.stderr()[-2000:]
     no_traceback(ra, rb, world, rec, *agents.values())
     for r in (ra, rb):
