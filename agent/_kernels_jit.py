@@ -214,3 +214,106 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
                 P_out[n, i, j] = t
                 P_out[n, j, i] = t
     return True
+
+
+@_jit
+def _chol_inv(S, out):  # pragma: no cover - compiled
+    """_chol_inv5 for any (m, m) S."""
+    m = S.shape[0]
+    L = np.zeros((m, m))
+    for j in range(m):
+        s = S[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:  # also catches NaN
+            return False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, m):
+            t = S[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    Li = np.zeros((m, m))
+    for i in range(m):
+        Li[i, i] = 1.0 / L[i, i]
+        for j in range(i):
+            t = 0.0
+            for k in range(j, i):
+                t -= L[i, k] * Li[k, j]
+            Li[i, j] = t / L[i, i]
+    for i in range(m):
+        for j in range(i, m):
+            t = 0.0
+            for k in range(j, m):
+                t += Li[k, i] * Li[k, j]
+            out[i, j] = t
+            out[j, i] = t
+    return True
+
+
+@_jit
+def ekf_update(x, P, y, H, R, x_out, P_out):  # pragma: no cover - compiled
+    """One Joseph-form EKF update (estimate._ekf_update_inv): K = P H' S^-1 with S = H P H' + R,
+    x+ = x + K y, P+ = (I - K H) P (I - K H)' + K R K' (exactly symmetric). x (n,), P (n, n),
+    y (m,), H (m, n), R (m, m). Writes x_out, P_out; returns the NIS y' S^-1 y, or NaN
+    (outputs undefined) when S is not positive definite or anything is not finite."""
+    n, m = x.shape[0], y.shape[0]
+    PHt = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            t = 0.0
+            for k in range(n):
+                t += P[i, k] * H[j, k]
+            PHt[i, j] = t
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            t = R[i, j]
+            for k in range(n):
+                t += H[i, k] * PHt[k, j]
+            S[i, j] = t
+    for i in range(m):  # symmetric by construction; make it exactly so
+        for j in range(i + 1, m):
+            S[i, j] = S[j, i] = 0.5 * (S[i, j] + S[j, i])
+    Si = np.empty((m, m))
+    if not _chol_inv(S, Si):
+        return math.nan
+    K = np.empty((n, m))
+    _matmul(PHt, Si, K)
+    for i in range(n):
+        t = x[i]
+        for k in range(m):
+            t += K[i, k] * y[k]
+        x_out[i] = t
+    A = np.empty((n, n))  # I - K H
+    for i in range(n):
+        for j in range(n):
+            t = 1.0 if i == j else 0.0
+            for k in range(m):
+                t -= K[i, k] * H[k, j]
+            A[i, j] = t
+    T = np.empty((n, n))
+    _matmul(A, P, T)
+    KR = np.empty((n, m))
+    _matmul(K, R, KR)
+    for i in range(n):
+        for j in range(i, n):
+            t = 0.0
+            for k in range(n):
+                t += T[i, k] * A[j, k]
+            for k in range(m):
+                t += KR[i, k] * K[j, k]
+            P_out[i, j] = t
+            P_out[j, i] = t
+    nis = 0.0
+    for i in range(m):
+        t = 0.0
+        for j in range(m):
+            t += Si[i, j] * y[j]
+        nis += y[i] * t
+    if not math.isfinite(nis):
+        return math.nan
+    for i in range(n):
+        if not math.isfinite(x_out[i]):
+            return math.nan
+    return nis

@@ -745,6 +745,10 @@ class TargetFilter:
         self.x: np.ndarray | None = None
         self.P: np.ndarray | None = None
         self.nis = float("nan")
+        # the compiled update (agent.kernels.ekf_update; False: numpy only, tests set it) and
+        # its R buffer: the tracer's constant variances, the camera block set per update
+        self.compiled = kernels.available()
+        self._R = R_tracer.copy()
 
     def initialize(self, z: np.ndarray, own_vel) -> None:
         # best position guess: the camera (far more precise than the tracer)
@@ -773,7 +777,21 @@ class TargetFilter:
         self.x, self.P = np.array(x_new), _predict_cov(self.P, self.phi, self.Q)
 
     def update(self, z: np.ndarray) -> None:
-        """Eqs 89-92 (Joseph form) with z = [R cos Psi, R sin Psi, x_tracer, y_tracer]."""
+        """Eqs 89-92 (Joseph form) with z = [R cos Psi, R sin Psi, x_tracer, y_tracer].
+
+        Compiled (agent.kernels.ekf_update) when the kernels run; an update the kernel
+        declines (S not positive definite, anything not finite) runs the numpy reference
+        below, which behaves as it always did."""
+        if self.compiled:
+            y0, y1, y2, y3, r00, r01, _, r11 = self._update_values(z)
+            R = self._R
+            R[0, 0], R[0, 1], R[1, 0], R[1, 1] = r00, r01, r01, r11
+            y = np.array((y0, y1, y2, y3))
+            x, P = np.empty(4), np.empty((4, 4))
+            nis = kernels.ekf_update(self.x, self.P, y, TARGET_H, R, x, P)
+            if nis == nis:  # not NaN
+                self.x, self.P, self.nis = x, P, nis
+                return
         v = self._pack.fill(self._update_values(z))
         y, Rm = v["y"], v["R"]  # = z - TARGET_H x (Eq 89) and target_R(x)
         x, P, _, S_inv = _ekf_update_inv(self.x, self.P, y, TARGET_H, Rm)

@@ -1,5 +1,8 @@
 """Compiled kernels (numba) for the robot's per-tick hot path: the teammate bank's update and
-prediction of every filter on the usual tick (every teammate heard once, none new).
+prediction of every filter on the usual tick (every teammate heard once, none new), and the
+target filter's update (`ekf_update`, the same Joseph form on 4 states and 4 outputs: ~2 us
+against ~11 us for the numpy products of estimate._ekf_update_inv on one small filter, where
+numpy's per-call overhead is the cost; it was the largest part of Brain.step at 4 robots).
 
 Why compiled: a robot runs one 8-state EKF per teammate every tick. In Python, even with
 per-filter terms on floats and the matrix products batched in numpy (TeammateBank's
@@ -28,12 +31,14 @@ NUMBA_CACHE_DIR), so later processes load them in milliseconds.
 
 from __future__ import annotations
 
+import math
 import os
 
 ENV_JIT = "HUNT_JIT"
+KERNELS = ("bank_update_predict", "ekf_update")  # the compiled functions, by name in _state
 _OFF = ("0", "false", "no", "off")
 
-_state: dict = {}  # "bank_update_predict" once built; "reason" why not
+_state: dict = {}  # KERNELS once built; "ok"; "reason" why not
 
 
 def _load():
@@ -49,8 +54,25 @@ def _load():
     except ImportError as exc:  # the reference path runs
         _state.update(ok=False, reason=f"numba cannot be imported: {exc}")
         return False
-    _state.update(ok=True, reason="", bank_update_predict=_kernels_jit.bank_update_predict)
+    _state.update(ok=True, reason="", bank_update_predict=_kernels_jit.bank_update_predict,
+                  ekf_update=_kernels_jit.ekf_update)
     return True
+
+
+def _call(name: str, fail, *args):
+    """_state[name](*args); `fail` when the kernels are off or the kernel cannot compile
+    (which turns the kernels off for the process, see why_not)."""
+    if not _load():
+        return fail
+    try:
+        return _state[name](*args)
+    except Exception as exc:
+        from numba.core.errors import NumbaError
+
+        if not isinstance(exc, NumbaError):
+            raise
+        _state.update(ok=False, reason=f"the kernel failed to compile: {type(exc).__name__}: {str(exc)[:300]}")
+        return fail
 
 
 def available() -> bool:
@@ -69,17 +91,14 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
     """The compiled teammate-bank step (agent._kernels_jit). False: the caller runs the
     reference path (an innovation covariance the kernel cannot factor, or kernels that are
     off; a kernel numba fails to compile turns them off for the process, see why_not)."""
-    if not _load():
-        return False
-    try:
-        return _state["bank_update_predict"](x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out)
-    except Exception as exc:
-        from numba.core.errors import NumbaError
+    return _call("bank_update_predict", False, x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out)
 
-        if not isinstance(exc, NumbaError):
-            raise
-        _state.update(ok=False, reason=f"the kernel failed to compile: {type(exc).__name__}: {str(exc)[:300]}")
-        return False
+
+def ekf_update(x, P, y, H, R, x_out, P_out) -> float:
+    """One compiled Joseph-form EKF update (the target filter's, Eqs 89-92): writes x_out,
+    P_out and returns the NIS. NaN: the caller runs the reference path (S not positive
+    definite, something not finite, or kernels that are off)."""
+    return _call("ekf_update", math.nan, x, P, y, H, R, x_out, P_out)
 
 
 def warm() -> float:
@@ -98,6 +117,8 @@ def warm() -> float:
     z = np.array([[1.0, 1.0, 0.0, 0.0, 0.0]])
     bank_update_predict(x, P, z, np.zeros((1, 2)), 0.0, 0.0, np.array([-40.0, -20.0, 0.1, 1.0, 0.1, 0.1, 0.1]),
                         np.array([1.0, 0.5, 0.1]), 0.05, np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)))
+    H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
+    ekf_update(np.zeros(4), np.eye(4), np.zeros(4), H, np.eye(4), np.empty(4), np.empty((4, 4)))
     return time.perf_counter() - t0 if _state["ok"] else 0.0
 
 
@@ -106,9 +127,11 @@ def prepare() -> tuple[float, bool]:
     compiled). (0.0, False) without the kernels."""
     if not _load():
         return 0.0, False
-    stats = _state["bank_update_predict"].stats
-    misses = sum(stats.cache_misses.values())  # a fork inherits its parent's counts
+    def misses() -> int:  # a fork inherits its parent's counts
+        return sum(sum(_state[k].stats.cache_misses.values()) for k in KERNELS)
+
+    before = misses()
     took = warm()
     if not _state.get("ok"):
         return 0.0, False
-    return took, sum(stats.cache_misses.values()) > misses
+    return took, misses() > before

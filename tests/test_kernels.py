@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from agent import kernels
-from agent.estimate import TeammateBank, _teammate_z_list
-from agent.params import EstimatorParams, RobotParams, RunParams, Scenario, SensorParams
+from agent.estimate import TargetFilter, TeammateBank, _teammate_z_list, target_z
+from agent.params import EstimatorParams, RobotParams, RunParams, Scenario, SensorParams, TargetParams
 from tools.metrics import summarize
 from tools.sim import run
 
@@ -110,17 +110,77 @@ def test_a_covariance_the_kernel_cannot_factor_falls_back_to_the_reference_path(
         assert not np.isfinite(out[0][0]).all()
 
 
+def random_target_filter(rng, compiled: bool) -> TargetFilter:
+    tf = TargetFilter(TargetParams(), S, EP, DT)
+    tf.compiled = compiled
+    r, a = rng.uniform(1.0, 20.0), rng.uniform(-np.pi, np.pi)
+    tf.x = np.array([r * np.cos(a), rng.normal(0, 0.5), r * np.sin(a), rng.normal(0, 0.5)])
+    A = rng.normal(0, 0.3, (4, 4))
+    tf.P = A @ A.T + 1e-3 * np.eye(4)
+    return tf
+
+
+def target_measurement(rng, tf: TargetFilter) -> np.ndarray:
+    x, y = float(tf.x[0]), float(tf.x[2])
+    return target_z(np.hypot(x, y) * (1 + 0.02 * rng.normal()), np.arctan2(y, x) + 0.02 * rng.normal(),
+                    x + rng.normal(0, 1.0), y + rng.normal(0, 1.0))
+
+
+def test_the_target_filter_update_compiled_equals_the_reference_path():
+    rng = np.random.default_rng(21)
+    for _ in range(200):
+        state = rng.bit_generator.state
+        ref = random_target_filter(rng, False)
+        rng.bit_generator.state = state
+        jit = random_target_filter(rng, True)
+        z = target_measurement(rng, ref)
+        ref.update(z)
+        jit.update(z)
+        assert_close(jit.x, ref.x, STEP_TOL)
+        assert_close(jit.P, ref.P, STEP_TOL)
+        assert jit.nis == pytest.approx(ref.nis, rel=STEP_TOL)
+        np.testing.assert_array_equal(jit.P, jit.P.T)  # exactly symmetric on the compiled path
+
+
+def test_a_target_update_the_kernel_declines_runs_the_reference_path():
+    """A target estimated at range 0 (the camera block of R divides by it: both paths raise
+    the same error) or a NaN measurement (the kernel returns NaN and the numpy reference
+    runs): bit for bit what the reference path always did."""
+    for case in ("range 0", "nan z"):
+        out = []
+        for compiled in (False, True):
+            tf = random_target_filter(np.random.default_rng(8), compiled)
+            z = target_measurement(np.random.default_rng(9), tf)
+            if case == "range 0":
+                tf.x[0] = tf.x[2] = 0.0
+            else:
+                z[1] = np.nan
+            with np.errstate(all="ignore"):
+                try:
+                    tf.update(z)
+                    out.append((tf.x.copy(), tf.P.copy(), tf.nis))
+                except (ArithmeticError, ValueError) as exc:
+                    out.append(type(exc))
+        if isinstance(out[0], type):
+            assert out[1] is out[0], case
+        else:
+            np.testing.assert_array_equal(out[1][0], out[0][0])
+            np.testing.assert_array_equal(out[1][1], out[0][1])
+            assert not np.isfinite(out[0][0]).all(), case
+
+
 @pytest.mark.slow
 def test_a_hunt_on_the_compiled_path_equals_the_reference_path(monkeypatch):
     sc = Scenario(run=RunParams(duration_s=120.0, seed=4))
     fast = summarize(run(sc))
-    orig_init = TeammateBank.__init__
+    for cls in (TeammateBank, TargetFilter):
+        orig_init = cls.__init__
 
-    def init_reference(self, *a, **k):
-        orig_init(self, *a, **k)
-        self.compiled = False
+        def init_reference(self, *a, _orig=orig_init, **k):
+            _orig(self, *a, **k)
+            self.compiled = False
 
-    monkeypatch.setattr(TeammateBank, "__init__", init_reference)
+        monkeypatch.setattr(cls, "__init__", init_reference)
     slow = summarize(run(sc))
     for key in ("encirclement_error", "max_angular_gap_ratio"):
         assert fast[key] == pytest.approx(slow[key], rel=RUN_TOL)
