@@ -317,3 +317,23 @@ def ekf_update(x, P, y, H, R, x_out, P_out):  # pragma: no cover - compiled
         if not math.isfinite(x_out[i]):
             return math.nan
     return nis
+
+
+@_jit
+def bank_update_predict_raw(x, P, raw, ax, ay, sensor, robot, dt, Q, x_out, P_out, tau_out):  # pragma: no cover
+    """bank_update_predict from the receptions as they came (raw (M, 8): the fields of
+    estimate.Reception, sender first): z = [rss cos psi, rss sin psi, theta, v, Phi] as
+    estimate._teammate_z_list computes it (the same libm cos and sin, the same products, so
+    the same floats) and tau = (tau1, tau2), written to tau_out (M, 2)."""
+    M = raw.shape[0]
+    z = np.empty((M, 5))
+    for n in range(M):
+        rss, psi = raw[n, 1], raw[n, 2]
+        z[n, 0] = math.cos(psi) * rss
+        z[n, 1] = math.sin(psi) * rss
+        z[n, 2] = raw[n, 3]
+        z[n, 3] = raw[n, 4]
+        z[n, 4] = raw[n, 5]
+        tau_out[n, 0] = raw[n, 6]
+        tau_out[n, 1] = raw[n, 7]
+    return bank_update_predict(x, P, z, tau_out, ax, ay, sensor, robot, dt, Q, x_out, P_out)

@@ -39,6 +39,7 @@ equations as `ekf_update` / `ekf_predict`; only the floating-point rounding diff
 from __future__ import annotations
 
 import math
+from itertools import chain
 from typing import NamedTuple
 
 import numpy as np
@@ -443,9 +444,13 @@ class TeammateBank:
         """
         if receptions and [rec.sender for rec in receptions] == self.ids:
             # the usual tick: one packet from every filter's teammate, in order, none new
-            # (so none stale either): update, target update and predict in one stack
-            zs = [_teammate_z_list(r.rss, r.psi, r.theta, r.v, r.phi) for r in receptions]
-            self._update_predict(zs, [(r.tau1, r.tau2) for r in receptions], own_acc_prev, target_update)
+            # (so none stale either): update, target update and predict in one stack;
+            # compiled, from the receptions' fields as one array (forming z and tau in Python
+            # was ~1 us a reception, issue 15)
+            if not (self.compiled and self._update_predict_raw(receptions, own_acc_prev, target_update)):
+                zs = [_teammate_z_list(r.rss, r.psi, r.theta, r.v, r.phi) for r in receptions]
+                self._update_predict(zs, [(r.tau1, r.tau2) for r in receptions], own_acc_prev, target_update,
+                                     kernel=False)
             self.last_heard[:] = t_prev
             return
         if receptions:
@@ -516,7 +521,24 @@ class TeammateBank:
             self._packs[kind] = pack
         return pack[1]
 
-    def _update_predict(self, zs: list, taus: list, own_acc_prev, target_update) -> None:
+    def _update_predict_raw(self, receptions, own_acc_prev, target_update) -> bool:
+        """`_update_predict` on the compiled path from the receptions themselves
+        (kernels.bank_update_predict_raw); False (nothing changed) when the kernel declines."""
+        M = len(receptions)
+        raw = np.array(list(chain.from_iterable(receptions)), dtype=float).reshape(M, 8)
+        x_out, P_out, tau = np.empty((M, 8)), np.empty((M, 8, 8)), np.empty((M, 2))
+        if not kernels.bank_update_predict_raw(
+            np.ascontiguousarray(self.x), np.ascontiguousarray(self.P), raw,
+            float(own_acc_prev[0]), float(own_acc_prev[1]), self._k_sensor, self._k_robot, float(self.dt),
+            self.Q, x_out, P_out, tau,
+        ):
+            return False
+        if target_update is not None:
+            target_update[0].update(target_update[1])
+        self.x, self.P, self.tau = x_out, P_out, tau
+        return True
+
+    def _update_predict(self, zs: list, taus: list, own_acc_prev, target_update, kernel: bool = True) -> None:
         """The update of every filter with zs (Eqs 69-70) and the prediction to t_k (Eq 71)
         with the Joseph form and the prediction as one product (_joseph_predict); with
         target_update = (target, z), target.update(z) rides in the same stack as an extra,
@@ -524,8 +546,9 @@ class TeammateBank:
 
         With the compiled kernels (agent.kernels) the teammate filters run there and the
         target's update on its own (the same math); an innovation covariance the kernel
-        cannot factor sends the tick to this reference path, which behaves as it always did."""
-        if self.compiled:
+        cannot factor sends the tick to this reference path, which behaves as it always did
+        (kernel=False: straight to it, the kernel has declined already)."""
+        if self.compiled and kernel:
             M = len(zs)
             tau = np.array(taus, dtype=float)
             x_out, P_out = np.empty((M, 8)), np.empty((M, 8, 8))

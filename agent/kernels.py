@@ -35,7 +35,7 @@ import math
 import os
 
 ENV_JIT = "HUNT_JIT"
-KERNELS = ("bank_update_predict", "ekf_update")  # the compiled functions, by name in _state
+KERNELS = ("bank_update_predict", "bank_update_predict_raw", "ekf_update")  # the compiled functions, by name in _state
 _OFF = ("0", "false", "no", "off")
 
 _state: dict = {}  # KERNELS once built; "ok"; "reason" why not
@@ -54,8 +54,7 @@ def _load():
     except ImportError as exc:  # the reference path runs
         _state.update(ok=False, reason=f"numba cannot be imported: {exc}")
         return False
-    _state.update(ok=True, reason="", bank_update_predict=_kernels_jit.bank_update_predict,
-                  ekf_update=_kernels_jit.ekf_update)
+    _state.update(ok=True, reason="", **{name: getattr(_kernels_jit, name) for name in KERNELS})
     return True
 
 
@@ -94,6 +93,13 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
     return _call("bank_update_predict", False, x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out)
 
 
+def bank_update_predict_raw(x, P, raw, ax, ay, sensor, robot, dt, Q, x_out, P_out, tau_out) -> bool:
+    """bank_update_predict from the receptions' fields as they came (raw (M, 8), as
+    estimate.Reception): the measurements and torques are formed in the kernel (the same
+    floats as estimate._teammate_z_list), the torques written to tau_out (M, 2)."""
+    return _call("bank_update_predict_raw", False, x, P, raw, ax, ay, sensor, robot, dt, Q, x_out, P_out, tau_out)
+
+
 def ekf_update(x, P, y, H, R, x_out, P_out) -> float:
     """One compiled Joseph-form EKF update (the target filter's, Eqs 89-92): writes x_out,
     P_out and returns the NIS. NaN: the caller runs the reference path (S not positive
@@ -117,6 +123,9 @@ def warm() -> float:
     z = np.array([[1.0, 1.0, 0.0, 0.0, 0.0]])
     bank_update_predict(x, P, z, np.zeros((1, 2)), 0.0, 0.0, np.array([-40.0, -20.0, 0.1, 1.0, 0.1, 0.1, 0.1]),
                         np.array([1.0, 0.5, 0.1]), 0.05, np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)))
+    bank_update_predict_raw(x, P, np.array([[1.0, 0.5, 0.1, 0.0, 0.5, 0.0, 0.0, 0.0]]), 0.0, 0.0,
+                            np.array([-40.0, -20.0, 0.1, 1.0, 0.1, 0.1, 0.1]), np.array([1.0, 0.5, 0.1]), 0.05,
+                            np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)), np.empty((1, 2)))
     H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
     ekf_update(np.zeros(4), np.eye(4), np.zeros(4), H, np.eye(4), np.empty(4), np.empty((4, 4)))
     return time.perf_counter() - t0 if _state["ok"] else 0.0

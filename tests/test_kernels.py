@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from agent import kernels
-from agent.estimate import TargetFilter, TeammateBank, _teammate_z_list, target_z
+from agent.estimate import Reception, TargetFilter, TeammateBank, _teammate_z_list, target_z
 from agent.params import EstimatorParams, RobotParams, RunParams, Scenario, SensorParams, TargetParams
 from tools.metrics import summarize
 from tools.sim import run
@@ -85,6 +85,57 @@ def test_one_step_of_the_kernel_equals_the_reference_path(M):
         np.testing.assert_array_equal(jit.tau, ref.tau)
         # the covariance stays exactly symmetric on the compiled path
         np.testing.assert_array_equal(jit.P, jit.P.swapaxes(1, 2))
+
+
+def receptions_for(rng, bank) -> list[Reception]:
+    out = []
+    for j, row in zip(bank.ids, bank.x):
+        R = float(np.hypot(row[0], row[2])) * (1 + 0.05 * rng.normal())
+        out.append(Reception(j, S.p0 + S.alpha * float(np.log(R)), float(np.arctan2(row[2], row[0]) + 0.05 * rng.normal()),
+                             float(row[4] + 0.05 * rng.normal()), float(row[6]), float(row[7]),
+                             float(rng.normal(0, 0.3)), float(rng.normal(0, 0.4))))
+    return out
+
+
+@pytest.mark.parametrize("M", [1, 31])
+def test_the_usual_tick_from_the_receptions_equals_the_kernel_on_z_bit_for_bit(M):
+    """bank._step's usual tick hands the receptions' fields to the kernel as they came
+    (bank_update_predict_raw forms z and tau there): the same floats as forming z with
+    _teammate_z_list in Python and calling bank_update_predict."""
+    rng = np.random.default_rng(300 + M)
+    for _ in range(10):
+        a = random_bank(rng, M, True)
+        b = random_bank(np.random.default_rng(0), M, True)
+        b.x, b.P = a.x.copy(), a.P.copy()
+        recs = receptions_for(rng, a)
+        acc = (float(rng.normal(0, 0.2)), float(rng.normal(0, 0.2)))
+        a._step(1.0, recs, (0.0, 0.0), acc, None)
+        zs = [_teammate_z_list(r.rss, r.psi, r.theta, r.v, r.phi) for r in recs]
+        b._update_predict(zs, [(r.tau1, r.tau2) for r in recs], acc, None)
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.P, b.P)
+        np.testing.assert_array_equal(a.tau, b.tau)
+
+
+def test_a_usual_tick_the_kernel_declines_runs_the_reference_path():
+    """A teammate estimated at range 0: the raw kernel declines and the tick runs the numpy
+    reference, exactly as a bank without kernels."""
+    out = []
+    for compiled in (False, True):
+        bank = random_bank(np.random.default_rng(5), 2, compiled)
+        recs = receptions_for(np.random.default_rng(6), bank)
+        bank.x[1, 0] = bank.x[1, 2] = 0.0
+        with np.errstate(all="ignore"):
+            try:
+                bank._step(1.0, recs, (0.0, 0.0), (0.1, -0.1), None)
+                out.append((bank.x.copy(), bank.P.copy()))
+            except (ArithmeticError, ValueError) as exc:
+                out.append(type(exc))
+    if isinstance(out[0], type):
+        assert out[1] is out[0]
+    else:
+        np.testing.assert_array_equal(out[1][0], out[0][0])
+        np.testing.assert_array_equal(out[1][1], out[0][1])
 
 
 def test_a_covariance_the_kernel_cannot_factor_falls_back_to_the_reference_path():
