@@ -337,3 +337,75 @@ def bank_update_predict_raw(x, P, raw, ax, ay, sensor, robot, dt, Q, x_out, P_ou
         tau_out[n, 0] = raw[n, 6]
         tau_out[n, 1] = raw[n, 7]
     return bank_update_predict(x, P, z, tau_out, ax, ay, sensor, robot, dt, Q, x_out, P_out)
+
+
+@_jit
+def safety(prox, theta, ovx, ovy, team, x_it, has_target, ax, ay, k):  # pragma: no cover - compiled
+    """control.safety_acceleration (the safety layer, ours) on arrays: prox (K, 2) the
+    returns (range, bearing); team (M, >= 4) the teammate filters' relative states (rows
+    [x, x_dot, y, y_dot, ...]); x_it (4,) the target filter's (read only with has_target);
+    (ax, ay) the group law's q_dd_d; k = [d_0, d_s, a_b, t_r, half length, half width, gate,
+    target radius, k_s, k_b]. Returns (ax, ay, hold, hit): hit False means "no return near
+    enough" (the caller leaves q_dd_d as it was). Every teammate row is matched (the
+    reference's prefilter by reach is exact, so it changes nothing)."""
+    d0, band, a_b, t_r, hl, hw, gate, r_t, k_s, k_b = k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8], k[9]
+    half_diag = math.hypot(hl, hw)
+    ct, st = math.cos(theta), math.sin(theta)
+    gate_r2 = (half_diag + gate) ** 2
+    gate_t2 = (r_t + gate) ** 2
+    hit = False
+    hold = False
+    for p in range(prox.shape[0]):
+        rho, psi = prox[p, 0], prox[p, 1]
+        px, py = rho * math.cos(psi), rho * math.sin(psi)
+        u = px * ct + py * st  # the return in body axes
+        v = py * ct - px * st
+        eu, ev = abs(u) - hl, abs(v) - hw
+        if eu > 0.0 or ev > 0.0:
+            qu = max(-hl, min(hl, u))
+            qv = max(-hw, min(hw, v))
+            gu, gv = u - qu, v - qv
+            clearance = math.hypot(gu, gv)
+        else:  # inside the own footprint (noise): push along the line from the centre
+            gu, gv = u, v
+            clearance = max(eu, ev)
+        g = math.hypot(gu, gv)
+        if g == 0.0:
+            continue
+        nx, ny = (gu * ct - gv * st) / g, (gu * st + gv * ct) / g
+        own_n = ovx * nx + ovy * ny
+        matched = False
+        vc = 0.0
+        for j in range(team.shape[0]):
+            dx, dy = team[j, 0] - px, team[j, 2] - py
+            if dx * dx + dy * dy < gate_r2:
+                vj = -(team[j, 1] * nx + team[j, 3] * ny)
+                if not matched or vj > vc:
+                    vc, matched = vj, True
+        if has_target:
+            dx, dy = x_it[0] - px, x_it[2] - py
+            if dx * dx + dy * dy < gate_t2:
+                vj = -(x_it[1] * nx + x_it[3] * ny)
+                if not matched or vj > vc:
+                    vc, matched = vj, True
+        if not matched:
+            vc = own_n
+        m = clearance - d0 - (vc * t_r + vc * vc / (2.0 * a_b) if vc > 0.0 else 0.0)
+        if m >= 2.0 * band:
+            continue
+        an = ax * nx + ay * ny
+        if an > 0.0:
+            f = min(1.0, 2.0 - m / band)
+            ax -= f * an * nx
+            ay -= f * an * ny
+            hit = True
+        if m >= band:
+            continue
+        w = min(2.0, 1.0 - m / band)
+        a = k_s * w + (k_b * w * vc if vc > 0.0 else 0.0)
+        ax -= a * nx
+        ay -= a * ny
+        hit = True
+        if m < 0.0 and own_n > 0.0:
+            hold = True
+    return ax, ay, hold, hit

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from agent import control, model
+from agent import control, kernels, model
 from agent.estimate import TargetFilter, TeammateBank, _escape_force_xy, _target_z_list
 from agent.params import Scenario
 from agent.protocol import Actuate, Estimate, Radio, Sense
@@ -33,6 +33,23 @@ class Brain:
         self._coef = None  # (sense, coefficients at its state), see _coefficients
         self._R_R: dict[int, float] = {}  # R_R by group size
         self._turn_side = 0.0  # full-lock side while the reference is behind (see control)
+        # the compiled safety layer's constants (kernels.safety); None: the reference only
+        self._safety_k = (control.safety_constants(sc.control, sc.robot, sc.target.radius_m)
+                          if kernels.available() else None)
+
+    def _safety(self, sense: Sense, own_vel, rel_team, x_it, q_dd_d):
+        """control.safety_acceleration, compiled when the kernels run (kernels.safety, the
+        same arithmetic on arrays); a result that is not finite, or kernels that are off,
+        run the reference, so a poisoned tick behaves as it always did."""
+        c, rp = self.sc.control, self.sc.robot
+        if self._safety_k is not None:
+            out = kernels.safety(np.array(sense.proximity, dtype=float), float(sense.theta), float(own_vel[0]),
+                                 float(own_vel[1]), np.ascontiguousarray(self.bank.x, dtype=float), self.target.x,
+                                 True, float(q_dd_d[0]), float(q_dd_d[1]), self._safety_k)
+            if out is not None and math.isfinite(out[0]) and math.isfinite(out[1]):
+                return (out[0], out[1], out[2]) if out[3] else None
+        return control.safety_acceleration(sense.proximity, sense.theta, own_vel, rel_team, x_it, q_dd_d, c, rp,
+                                           self.sc.target.radius_m)
 
     def own_velocity(self, theta: float, v: float, phi: float) -> tuple[float, float]:
         """Eqs 4-5 from proprioception."""
@@ -113,8 +130,7 @@ class Brain:
         q_dd_d = control.desired_acceleration(rel_team, x_it, a_t, R_R, c)
         hold = False
         if c.safety and sense.proximity:  # the safety layer (ours): nothing near, no effect
-            safe = control.safety_acceleration(sense.proximity, sense.theta, own_vel, rel_team, x_it, q_dd_d, c, rp,
-                                                sc.target.radius_m)
+            safe = self._safety(sense, own_vel, rel_team, x_it, q_dd_d)
             if safe is not None:
                 q_dd_d, hold = (safe[0], safe[1]), safe[2]
         if c.desired_velocity == "integrated":

@@ -129,6 +129,13 @@ def desired_acceleration(
     return ax, ay
 
 
+def safety_constants(c: ControlParams, r: RobotParams, r_t: float) -> np.ndarray:
+    """safety_acceleration's constants as the compiled layer (agent.kernels.safety) takes
+    them: [d_0, d_s, a_b, t_r, half length, half width, gate, target radius, k_s, k_b]."""
+    return np.array([c.safety_min_clearance_m, c.safety_clearance_m, c.safety_decel, c.safety_reaction_s,
+                     r.d, 0.5 * r.width_m, c.safety_gate_m, r_t, c.safety_gain, c.safety_brake], dtype=float)
+
+
 def safety_acceleration(proximity, theta: float, own_vel, rel_team, x_it, q_dd_d,
                         c: ControlParams, r: RobotParams, r_t: float):
     """The safety layer (ours, issue 14): q_dd_d of the group law corrected for what the

@@ -1,6 +1,6 @@
 """Compiled kernels (numba) for the robot's per-tick hot path: the teammate bank's update and
-prediction of every filter on the usual tick (every teammate heard once, none new), and the
-target filter's update (`ekf_update`, the same Joseph form on 4 states and 4 outputs: ~2 us
+prediction of every filter on the usual tick (every teammate heard once, none new), the
+safety layer (`safety`, control.safety_acceleration on arrays), and the target filter's update (`ekf_update`, the same Joseph form on 4 states and 4 outputs: ~2 us
 against ~11 us for the numpy products of estimate._ekf_update_inv on one small filter, where
 numpy's per-call overhead is the cost; it was the largest part of Brain.step at 4 robots).
 
@@ -35,7 +35,7 @@ import math
 import os
 
 ENV_JIT = "HUNT_JIT"
-KERNELS = ("bank_update_predict", "bank_update_predict_raw", "ekf_update")  # the compiled functions, by name in _state
+KERNELS = ("bank_update_predict", "bank_update_predict_raw", "ekf_update", "safety")  # the compiled functions, by name in _state
 _OFF = ("0", "false", "no", "off")
 
 _state: dict = {}  # KERNELS once built; "ok"; "reason" why not
@@ -107,6 +107,12 @@ def ekf_update(x, P, y, H, R, x_out, P_out) -> float:
     return _call("ekf_update", math.nan, x, P, y, H, R, x_out, P_out)
 
 
+def safety(prox, theta, ovx, ovy, team, x_it, has_target, ax, ay, k):
+    """The compiled safety layer (control.safety_acceleration on arrays, see
+    agent._kernels_jit.safety): (ax, ay, hold, hit), or None when the kernels are off."""
+    return _call("safety", None, prox, theta, ovx, ovy, team, x_it, has_target, ax, ay, k)
+
+
 def warm() -> float:
     """Compile (or load from numba's cache) every kernel now, so that no tick pays for it:
     the first compile takes seconds, far past a lockstep deadline. Returns the seconds it
@@ -128,6 +134,7 @@ def warm() -> float:
                             np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)), np.empty((1, 2)))
     H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
     ekf_update(np.zeros(4), np.eye(4), np.zeros(4), H, np.eye(4), np.empty(4), np.empty((4, 4)))
+    safety(np.array([[1.0, 0.0]]), 0.0, 0.0, 0.0, x, np.zeros(4), True, 0.0, 0.0, np.ones(10))
     return time.perf_counter() - t0 if _state["ok"] else 0.0
 
 

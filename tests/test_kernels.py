@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from agent import kernels
+from agent.brain import Brain
 from agent.estimate import Reception, TargetFilter, TeammateBank, _teammate_z_list, target_z
 from agent.params import EstimatorParams, RobotParams, RunParams, Scenario, SensorParams, TargetParams
 from tools.metrics import summarize
@@ -220,6 +221,48 @@ def test_a_target_update_the_kernel_declines_runs_the_reference_path():
             assert not np.isfinite(out[0][0]).all(), case
 
 
+def test_the_compiled_safety_layer_equals_the_reference():
+    """kernels.safety against control.safety_acceleration on random crowds: returns all
+    round the robot, teammate and target estimates near some of them (matched) or not, own
+    velocities towards and away, with and without a target estimate."""
+    from agent import control
+    from agent.params import ControlParams
+
+    c, rp, r_t = ControlParams(), RobotParams(), TargetParams().radius_m
+    k = control.safety_constants(c, rp, r_t)
+    rng = np.random.default_rng(31)
+    hits = holds = 0
+    for n in range(3000):
+        K, M = int(rng.integers(1, 8)), int(rng.integers(0, 10))
+        prox = [(float(rng.uniform(0.05, 4.0)), float(rng.uniform(-np.pi, np.pi))) for _ in range(K)]
+        team = np.zeros((M, 8))
+        for j in range(M):  # half of them at a return (noise within the gate), half anywhere
+            if j < K and rng.random() < 0.5:
+                rho, psi = prox[j]
+                team[j, [0, 2]] = rho * np.cos(psi), rho * np.sin(psi)
+                team[j, [0, 2]] += rng.normal(0, 0.3, 2)
+            else:
+                team[j, [0, 2]] = rng.uniform(-8, 8, 2)
+            team[j, [1, 3]] = rng.normal(0, 1.5, 2)
+        team[:, 4:] = rng.normal(0, 1, (M, 4))
+        x_it = np.array([*rng.uniform(-3, 3, 1), *rng.normal(0, 1, 1), *rng.uniform(-3, 3, 1), *rng.normal(0, 1, 1)])
+        has_t = n % 3 != 0
+        theta = float(rng.uniform(-np.pi, np.pi))
+        own_vel, q = rng.normal(0, 1.2, 2), rng.normal(0, 2.0, 2)
+        ref = control.safety_acceleration(prox, theta, tuple(own_vel.tolist()), team[:, :4].tolist(),
+                                          x_it.tolist() if has_t else None, tuple(q.tolist()), c, rp, r_t)
+        ax, ay, hold, hit = kernels.safety(np.array(prox), theta, float(own_vel[0]), float(own_vel[1]), team, x_it,
+                                           has_t, float(q[0]), float(q[1]), k)
+        assert hit == (ref is not None), n
+        if ref is not None:
+            hits += 1
+            holds += hold
+            assert (ax, ay) == pytest.approx(ref[:2], rel=STEP_TOL, abs=STEP_TOL), n
+            assert hold == ref[2], n
+    print(f"\n[safety kernel] {hits} of 3000 crowds acted on, {holds} holds")
+    assert hits > 500 and holds > 20 and 3000 - hits > 100, (hits, holds)  # every branch, and "nothing near"
+
+
 @pytest.mark.slow
 def test_a_hunt_on_the_compiled_path_equals_the_reference_path(monkeypatch):
     sc = Scenario(run=RunParams(duration_s=120.0, seed=4))
@@ -232,6 +275,13 @@ def test_a_hunt_on_the_compiled_path_equals_the_reference_path(monkeypatch):
             self.compiled = False
 
         monkeypatch.setattr(cls, "__init__", init_reference)
+    orig_brain = Brain.__init__
+
+    def brain_reference(self, *a, **k):
+        orig_brain(self, *a, **k)
+        self._safety_k = None  # the safety layer's reference (control.safety_acceleration)
+
+    monkeypatch.setattr(Brain, "__init__", brain_reference)
     slow = summarize(run(sc))
     for key in ("encirclement_error", "max_angular_gap_ratio"):
         assert fast[key] == pytest.approx(slow[key], rel=RUN_TOL)
