@@ -11,39 +11,40 @@ _jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
 @_jit
-def _chol_inv5(S, out):  # pragma: no cover - compiled
-    """out = S^-1 for a symmetric positive-definite (5, 5) S by Cholesky. False if S is
-    not positive definite (or not finite): the caller then runs the reference path."""
-    L = np.zeros((5, 5))
-    for j in range(5):
+def _chol_inv(S, out):  # pragma: no cover - compiled
+    """out = S^-1 for a symmetric positive-definite (m, m) S by Cholesky. False if S is not
+    positive definite (or not finite): the caller then runs the reference path."""
+    m = S.shape[0]
+    L = np.zeros((m, m))
+    for j in range(m):
         s = S[j, j]
         for k in range(j):
             s -= L[j, k] * L[j, k]
         if not s > 0.0:  # also catches NaN
             return False
         L[j, j] = math.sqrt(s)
-        for i in range(j + 1, 5):
+        for i in range(j + 1, m):
             t = S[i, j]
             for k in range(j):
                 t -= L[i, k] * L[j, k]
             L[i, j] = t / L[j, j]
-    # Linv lower triangular, then S^-1 = Linv' Linv
-    Li = np.zeros((5, 5))
-    for i in range(5):
+    Li = np.zeros((m, m))
+    for i in range(m):
         Li[i, i] = 1.0 / L[i, i]
         for j in range(i):
             t = 0.0
             for k in range(j, i):
                 t -= L[i, k] * Li[k, j]
             Li[i, j] = t / L[i, i]
-    for i in range(5):
-        for j in range(i, 5):
+    for i in range(m):
+        for j in range(i, m):
             t = 0.0
-            for k in range(j, 5):
+            for k in range(j, m):
                 t += Li[k, i] * Li[k, j]
             out[i, j] = t
             out[j, i] = t
     return True
+
 
 @_jit
 def _matmul(A, B, out):  # pragma: no cover - compiled
@@ -129,7 +130,7 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
         for i in range(5):  # symmetric by construction; make it exactly so
             for j in range(i + 1, 5):
                 S[i, j] = S[j, i] = 0.5 * (S[i, j] + S[j, i])
-        if not _chol_inv5(S, Si):
+        if not _chol_inv(S, Si):
             return False
         _matmul(PHt, Si, K)
         for i in range(8):
@@ -213,41 +214,6 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
                     t += T[i, k] * F[j, k]
                 P_out[n, i, j] = t
                 P_out[n, j, i] = t
-    return True
-
-
-@_jit
-def _chol_inv(S, out):  # pragma: no cover - compiled
-    """_chol_inv5 for any (m, m) S."""
-    m = S.shape[0]
-    L = np.zeros((m, m))
-    for j in range(m):
-        s = S[j, j]
-        for k in range(j):
-            s -= L[j, k] * L[j, k]
-        if not s > 0.0:  # also catches NaN
-            return False
-        L[j, j] = math.sqrt(s)
-        for i in range(j + 1, m):
-            t = S[i, j]
-            for k in range(j):
-                t -= L[i, k] * L[j, k]
-            L[i, j] = t / L[j, j]
-    Li = np.zeros((m, m))
-    for i in range(m):
-        Li[i, i] = 1.0 / L[i, i]
-        for j in range(i):
-            t = 0.0
-            for k in range(j, i):
-                t -= L[i, k] * Li[k, j]
-            Li[i, j] = t / L[i, i]
-    for i in range(m):
-        for j in range(i, m):
-            t = 0.0
-            for k in range(j, m):
-                t += Li[k, i] * Li[k, j]
-            out[i, j] = t
-            out[j, i] = t
     return True
 
 

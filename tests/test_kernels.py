@@ -71,6 +71,26 @@ def assert_close(a, b, tol):
     assert float(np.max(np.abs(a - b))) <= tol * scale
 
 
+def outcome(step, state):
+    """What `step()` left (copies of the arrays `state()` returns), or the type of the error
+    it raised."""
+    with np.errstate(all="ignore"):
+        try:
+            step()
+        except (ArithmeticError, ValueError) as exc:
+            return type(exc)
+    return tuple(np.array(a, copy=True) for a in state())
+
+
+def assert_same_outcome(got, ref) -> None:
+    if isinstance(ref, type):
+        assert got is ref
+    else:
+        assert not isinstance(got, type), got
+        for g, r in zip(got, ref):
+            np.testing.assert_array_equal(g, r)
+
+
 @pytest.mark.parametrize("M", [1, 3, 7, 31])
 def test_one_step_of_the_kernel_equals_the_reference_path(M):
     rng = np.random.default_rng(100 + M)
@@ -126,17 +146,8 @@ def test_a_usual_tick_the_kernel_declines_runs_the_reference_path():
         bank = random_bank(np.random.default_rng(5), 2, compiled)
         recs = receptions_for(np.random.default_rng(6), bank)
         bank.x[1, 0] = bank.x[1, 2] = 0.0
-        with np.errstate(all="ignore"):
-            try:
-                bank._step(1.0, recs, (0.0, 0.0), (0.1, -0.1), None)
-                out.append((bank.x.copy(), bank.P.copy()))
-            except (ArithmeticError, ValueError) as exc:
-                out.append(type(exc))
-    if isinstance(out[0], type):
-        assert out[1] is out[0]
-    else:
-        np.testing.assert_array_equal(out[1][0], out[0][0])
-        np.testing.assert_array_equal(out[1][1], out[0][1])
+        out.append(outcome(lambda: bank._step(1.0, recs, (0.0, 0.0), (0.1, -0.1), None), lambda: (bank.x, bank.P)))
+    assert_same_outcome(out[1], out[0])
 
 
 def test_a_covariance_the_kernel_cannot_factor_falls_back_to_the_reference_path():
@@ -148,18 +159,9 @@ def test_a_covariance_the_kernel_cannot_factor_falls_back_to_the_reference_path(
         bank = random_bank(np.random.default_rng(5), 2, compiled)
         bank.x[1, 0] = bank.x[1, 2] = 0.0
         zs, taus = measurements(np.random.default_rng(6), random_bank(np.random.default_rng(4), 2, False))
-        with np.errstate(all="ignore"):
-            try:
-                bank._update_predict(zs, taus, (0.0, 0.0), None)
-                out.append((bank.x.copy(), bank.P.copy()))
-            except (ArithmeticError, ValueError) as exc:
-                out.append(type(exc))
-    if isinstance(out[0], type):
-        assert out[1] is out[0]
-    else:
-        np.testing.assert_array_equal(out[1][0], out[0][0])
-        np.testing.assert_array_equal(out[1][1], out[0][1])
-        assert not np.isfinite(out[0][0]).all()
+        out.append(outcome(lambda: bank._update_predict(zs, taus, (0.0, 0.0), None), lambda: (bank.x, bank.P)))
+    assert_same_outcome(out[1], out[0])
+    assert isinstance(out[0], type) or not np.isfinite(out[0][0]).all()
 
 
 def random_target_filter(rng, compiled: bool) -> TargetFilter:
@@ -207,18 +209,9 @@ def test_a_target_update_the_kernel_declines_runs_the_reference_path():
                 tf.x[0] = tf.x[2] = 0.0
             else:
                 z[1] = np.nan
-            with np.errstate(all="ignore"):
-                try:
-                    tf.update(z)
-                    out.append((tf.x.copy(), tf.P.copy(), tf.nis))
-                except (ArithmeticError, ValueError) as exc:
-                    out.append(type(exc))
-        if isinstance(out[0], type):
-            assert out[1] is out[0], case
-        else:
-            np.testing.assert_array_equal(out[1][0], out[0][0])
-            np.testing.assert_array_equal(out[1][1], out[0][1])
-            assert not np.isfinite(out[0][0]).all(), case
+            out.append(outcome(lambda: tf.update(z), lambda: (tf.x, tf.P, tf.nis)))
+        assert_same_outcome(out[1], out[0])
+        assert isinstance(out[0], type) or not np.isfinite(out[0][0]).all(), case
 
 
 def test_the_compiled_safety_layer_equals_the_reference():
