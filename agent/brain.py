@@ -41,15 +41,15 @@ class Brain:
         """control.safety_acceleration, compiled when the kernels run (kernels.safety, the
         same arithmetic on arrays); a result that is not finite, or kernels that are off,
         run the reference, so a poisoned tick behaves as it always did."""
-        c, rp = self.sc.control, self.sc.robot
         if self._safety_k is not None:
             out = kernels.safety(np.array(sense.proximity, dtype=float), float(sense.theta), float(own_vel[0]),
                                  float(own_vel[1]), np.ascontiguousarray(self.bank.x, dtype=float), self.target.x,
                                  True, float(q_dd_d[0]), float(q_dd_d[1]), self._safety_k)
             if out is not None and math.isfinite(out[0]) and math.isfinite(out[1]):
                 return (out[0], out[1], out[2]) if out[3] else None
-        return control.safety_acceleration(sense.proximity, sense.theta, own_vel, rel_team, x_it, q_dd_d, c, rp,
-                                           self.sc.target.radius_m)
+        sc = self.sc
+        return control.safety_acceleration(sense.proximity, sense.theta, own_vel, rel_team, x_it, q_dd_d, sc.control,
+                                           sc.robot, sc.target.radius_m)
 
     def own_velocity(self, theta: float, v: float, phi: float) -> tuple[float, float]:
         """Eqs 4-5 from proprioception."""

@@ -1,8 +1,9 @@
 """Compiled kernels (numba) for the robot's per-tick hot path: the teammate bank's update and
 prediction of every filter on the usual tick (every teammate heard once, none new), the
-safety layer (`safety`, control.safety_acceleration on arrays), and the target filter's update (`ekf_update`, the same Joseph form on 4 states and 4 outputs: ~2 us
-against ~11 us for the numpy products of estimate._ekf_update_inv on one small filter, where
-numpy's per-call overhead is the cost; it was the largest part of Brain.step at 4 robots).
+safety layer (`safety`, control.safety_acceleration on arrays), and the target filter's
+update (`ekf_update`, the same Joseph form on 4 states and 4 outputs: ~2 us against ~11 us
+for the numpy products of estimate._ekf_update_inv on one small filter, where numpy's
+per-call overhead is the cost; it was the largest part of Brain.step at 4 robots).
 
 Why compiled: a robot runs one 8-state EKF per teammate every tick. In Python, even with
 per-filter terms on floats and the matrix products batched in numpy (TeammateBank's
@@ -35,7 +36,8 @@ import math
 import os
 
 ENV_JIT = "HUNT_JIT"
-KERNELS = ("bank_update_predict", "bank_update_predict_raw", "ekf_update", "safety")  # the compiled functions, by name in _state
+# the compiled functions, by their names in agent._kernels_jit and in _state
+KERNELS = ("bank_update_predict", "bank_update_predict_raw", "ekf_update", "safety")
 _OFF = ("0", "false", "no", "off")
 
 _state: dict = {}  # KERNELS once built; "ok"; "reason" why not
