@@ -39,7 +39,6 @@ equations as `ekf_update` / `ekf_predict`; only the floating-point rounding diff
 from __future__ import annotations
 
 import math
-from itertools import chain
 from typing import NamedTuple
 
 import numpy as np
@@ -318,8 +317,7 @@ def _gain(x, P, y, H, R):
 class Reception(NamedTuple):
     """One radio packet from teammate j as robot i received it (raw, Eq 43 + payload).
 
-    A named tuple: the world builds ~N^2 of them a tick (992 at 32 robots) and msgpack packs a
-    tuple as the array the wire carries, so neither side converts them (issue 15)."""
+    One row of a Receptions block; iterating a Sense's receptions yields these."""
 
     sender: int
     rss: float  # dB, p0 + alpha ln R + w_p
@@ -329,6 +327,72 @@ class Reception(NamedTuple):
     phi: float
     tau1: float
     tau2: float
+
+
+RECEPTION_FIELDS = len(Reception._fields)  # 8: a packet's row in a Receptions block
+
+
+class Receptions:
+    """The radio packets of one tick for one robot (Sense.receptions): an (M, 8) float64
+    array, one row per packet in Reception's field order (the sender's id as a float, exact).
+
+    Why a block and not a tuple of Reception: the world's medium computes every packet of a
+    tick in numpy and the robot's teammate kernel wants them as one array; in between, the
+    wire carries the block as one msgpack bin of little-endian float64 (agent.protocol). A
+    tuple per packet cost the world ~1 ms a tick at 48 robots to build and pack, and the
+    robot ~50-70 us to validate and repack (issue 15). It reads as a sequence of Reception
+    (len, iteration, indexing, equality with a tuple of them), so code that looks at single
+    packets is unchanged. The array is never written after construction."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: np.ndarray):
+        self.array = array
+
+    @classmethod
+    def of(cls, packets) -> "Receptions":
+        """A block from Receptions (itself) or an iterable of Reception / 8-item sequences."""
+        if isinstance(packets, Receptions):
+            return packets
+        rows = [tuple(p) for p in packets]
+        return cls(np.array(rows, dtype=float).reshape(len(rows), RECEPTION_FIELDS))
+
+    def senders(self) -> list[int]:
+        return self.array[:, 0].astype(np.int64).tolist()
+
+    def __len__(self) -> int:
+        return self.array.shape[0]
+
+    def __bool__(self) -> bool:
+        return self.array.shape[0] > 0
+
+    def __iter__(self):
+        for row in self.array.tolist():
+            row[0] = int(row[0])
+            yield Reception._make(row)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return Receptions(self.array[i])
+        row = self.array[i].tolist()
+        row[0] = int(row[0])
+        return Reception._make(row)
+
+    def __eq__(self, other) -> bool:
+        if isinstance(other, Receptions):
+            return self.array.shape == other.array.shape and bool((self.array == other.array).all())
+        if isinstance(other, (tuple, list)):
+            return len(other) == len(self) and all(tuple(a) == tuple(b) for a, b in zip(self, other))
+        return NotImplemented
+
+    def __hash__(self) -> int:
+        return hash(self.array.tobytes())
+
+    def __repr__(self) -> str:
+        return f"Receptions({list(self)!r})"
+
+
+NO_RECEPTIONS = Receptions(np.empty((0, RECEPTION_FIELDS)))
 
 
 # constant part of Theta^ij (rows 2-4 select theta_j, v_j, Phi_j) and the flat (5 x 8)
@@ -396,7 +460,7 @@ class TeammateBank:
         self._R2_payload = np.diag([0.0, 0.0, s.sigma_theta**2, s.sigma_v**2, s.sigma_phi**2])
         self._packs: dict[str, tuple] = {}  # see _pack
         self._fused = None  # (key, buffers) of _update_predict, see _fused_buffers
-        # the compiled path's constants (agent.kernels.bank_update_predict)
+        # the compiled path's constants (agent.kernels.bank_update_predict_raw)
         self._k_sensor = np.array([s.p0, s.alpha, s.sigma_psi, s.sigma_p, s.sigma_theta, s.sigma_v, s.sigma_phi])
         self._k_robot = np.array(model._constants(robot), dtype=float)
         self.compiled = kernels.available()  # False: the numpy reference path only (tests set it)
@@ -442,15 +506,15 @@ class TeammateBank:
         _TARGET_H_PADDED), one set of numpy calls for all. The filters are independent, so
         this is the same math as the updates one after the other (Eqs 69-71, 94-96).
         """
-        if receptions and [rec.sender for rec in receptions] == self.ids:
+        receptions = Receptions.of(receptions)
+        if receptions and receptions.senders() == self.ids:
             # the usual tick: one packet from every filter's teammate, in order, none new
             # (so none stale either): update, target update and predict in one stack;
-            # compiled, from the receptions' fields as one array (forming z and tau in Python
+            # compiled, from the receptions' block as it came (forming z and tau in Python
             # was ~1 us a reception, issue 15)
             if not (self.compiled and self._update_predict_raw(receptions, own_acc_prev, target_update)):
                 zs = [_teammate_z_list(r.rss, r.psi, r.theta, r.v, r.phi) for r in receptions]
-                self._update_predict(zs, [(r.tau1, r.tau2) for r in receptions], own_acc_prev, target_update,
-                                     kernel=False)
+                self._update_predict(zs, [(r.tau1, r.tau2) for r in receptions], own_acc_prev, target_update)
             self.last_heard[:] = t_prev
             return
         if receptions:
@@ -525,7 +589,7 @@ class TeammateBank:
         """`_update_predict` on the compiled path from the receptions themselves
         (kernels.bank_update_predict_raw); False (nothing changed) when the kernel declines."""
         M = len(receptions)
-        raw = np.array(list(chain.from_iterable(receptions)), dtype=float).reshape(M, 8)
+        raw = np.ascontiguousarray(receptions.array, dtype=np.float64)
         x_out, P_out, tau = np.empty((M, 8)), np.empty((M, 8, 8)), np.empty((M, 2))
         if not kernels.bank_update_predict_raw(
             np.ascontiguousarray(self.x), np.ascontiguousarray(self.P), raw,
@@ -538,29 +602,16 @@ class TeammateBank:
         self.x, self.P, self.tau = x_out, P_out, tau
         return True
 
-    def _update_predict(self, zs: list, taus: list, own_acc_prev, target_update, kernel: bool = True) -> None:
-        """The update of every filter with zs (Eqs 69-70) and the prediction to t_k (Eq 71)
-        with the Joseph form and the prediction as one product (_joseph_predict); with
-        target_update = (target, z), target.update(z) rides in the same stack as an extra,
-        zero-padded filter with F = I and Q = 0 (see _TARGET_H_PADDED).
+    def _update_predict(self, zs: list, taus: list, own_acc_prev, target_update) -> None:
+        """The reference (numpy) path of the usual tick: the update of every filter with zs
+        (Eqs 69-70) and the prediction to t_k (Eq 71) with the Joseph form and the
+        prediction as one product (_joseph_predict); with target_update = (target, z),
+        target.update(z) rides in the same stack as an extra, zero-padded filter with F = I
+        and Q = 0 (see _TARGET_H_PADDED).
 
-        With the compiled kernels (agent.kernels) the teammate filters run there and the
-        target's update on its own (the same math); an innovation covariance the kernel
-        cannot factor sends the tick to this reference path, which behaves as it always did
-        (kernel=False: straight to it, the kernel has declined already)."""
-        if self.compiled and kernel:
-            M = len(zs)
-            tau = np.array(taus, dtype=float)
-            x_out, P_out = np.empty((M, 8)), np.empty((M, 8, 8))
-            if kernels.bank_update_predict(
-                np.ascontiguousarray(self.x), np.ascontiguousarray(self.P), np.array(zs, dtype=float), tau,
-                float(own_acc_prev[0]), float(own_acc_prev[1]), self._k_sensor, self._k_robot, float(self.dt),
-                self.Q, x_out, P_out,
-            ):
-                if target_update is not None:
-                    target_update[0].update(target_update[1])
-                self.x, self.P, self.tau = x_out, P_out, tau
-                return
+        The compiled path of the same tick is `_update_predict_raw`; `_step` runs this one
+        without the kernels or when the kernel declines (an innovation covariance it cannot
+        factor), and it behaves as it always did."""
         M = len(zs)
         n = M if target_update is None else M + 1
         key = (M, n, self.dt)

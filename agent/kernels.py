@@ -37,7 +37,7 @@ import os
 
 ENV_JIT = "HUNT_JIT"
 # the compiled functions, by their names in agent._kernels_jit and in _state
-KERNELS = ("bank_update_predict", "bank_update_predict_raw", "ekf_update", "safety")
+KERNELS = ("bank_update_predict_raw", "ekf_update", "safety")
 _OFF = ("0", "false", "no", "off")
 
 _state: dict = {}  # KERNELS once built; "ok"; "reason" why not
@@ -88,17 +88,13 @@ def why_not() -> str:
     return _state["reason"]
 
 
-def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out) -> bool:
-    """The compiled teammate-bank step (agent._kernels_jit). False: the caller runs the
-    reference path (an innovation covariance the kernel cannot factor, or kernels that are
-    off; a kernel numba fails to compile turns them off for the process, see why_not)."""
-    return _call("bank_update_predict", False, x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out)
-
-
 def bank_update_predict_raw(x, P, raw, ax, ay, sensor, robot, dt, Q, x_out, P_out, tau_out) -> bool:
-    """bank_update_predict from the receptions' fields as they came (raw (M, 8), as
-    estimate.Reception): the measurements and torques are formed in the kernel (the same
-    floats as estimate._teammate_z_list), the torques written to tau_out (M, 2)."""
+    """The compiled teammate-bank step (agent._kernels_jit) from the receptions' fields as
+    they came (raw (M, 8), as estimate.Reception): the measurements and torques are formed in
+    the kernel (the same floats as estimate._teammate_z_list), the torques written to tau_out
+    (M, 2). False: the caller runs the reference path (an innovation covariance the kernel
+    cannot factor, or kernels that are off; a kernel numba fails to compile turns them off
+    for the process, see why_not)."""
     return _call("bank_update_predict_raw", False, x, P, raw, ax, ay, sensor, robot, dt, Q, x_out, P_out, tau_out)
 
 
@@ -128,9 +124,6 @@ def warm() -> float:
     t0 = time.perf_counter()
     x = np.array([[3.0, 0.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
     P = np.eye(8)[None].copy()
-    z = np.array([[1.0, 1.0, 0.0, 0.0, 0.0]])
-    bank_update_predict(x, P, z, np.zeros((1, 2)), 0.0, 0.0, np.array([-40.0, -20.0, 0.1, 1.0, 0.1, 0.1, 0.1]),
-                        np.array([1.0, 0.5, 0.1]), 0.05, np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)))
     bank_update_predict_raw(x, P, np.array([[1.0, 0.5, 0.1, 0.0, 0.5, 0.0, 0.0, 0.0]]), 0.0, 0.0,
                             np.array([-40.0, -20.0, 0.1, 1.0, 0.1, 0.1, 0.1]), np.array([1.0, 0.5, 0.1]), 0.05,
                             np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)), np.empty((1, 2)))

@@ -11,6 +11,9 @@ Per tick k (dt = run.dt_s):
     robot -> world   : JoinRequest (a query on world/join/<id|any>), answered by JoinReply
 
 Wire format: a msgpack map {"schema": "hunt.Sense", "version": 1, "seq": n, "stamp_ns": t, ...fields}.
+Sense.receptions, the one large field, travels as a msgpack bin: the (M, 8) block of
+estimate.Receptions as little-endian float64, row by row (64 bytes a packet, the sender's id
+as a float); decode also takes it as a list of 8-item lists, the form of recordings and JSON.
 `decode` checks every field (type, shape, finiteness, ranges, sizes) and raises
 ProtocolError naming the field; a node counts and drops such a message, never crashes.
 Floats travel as float64, so a message decodes to exactly the values that were encoded.
@@ -19,16 +22,15 @@ Floats travel as float64, so a message decodes to exactly the values that were e
 from __future__ import annotations
 
 import dataclasses
-import functools
-import itertools
 import math
 import reprlib
 from dataclasses import dataclass
 from typing import Any
 
 import msgpack
+import numpy as np
 
-from agent.estimate import Reception
+from agent.estimate import NO_RECEPTIONS, RECEPTION_FIELDS, Reception, Receptions
 
 SCHEMA_VERSION = 1
 MAX_ITEMS = 4096  # longest list accepted in any field (robots, receptions, teammates)
@@ -107,11 +109,15 @@ class Sense:
     u_prev: tuple[float, float]  # ideal command the world applied at tick k-1 (held if late)
     camera: tuple[float, float] | None  # (range m, bearing rad) of the target, Eq 73
     tracer: tuple[float, float] | None  # (x_it, y_it) m from the overhead tracer, Eq 77
-    receptions: tuple[Reception, ...]  # radio packets of tick k-1
+    receptions: Receptions  # radio packets of tick k-1 (a tuple of Reception is converted)
     n_alive: int  # robots in the run (for logging only; the controller counts what it hears)
     # proximity sensor (ours, issue 14): (range m, bearing rad) of the nearest point of every
     # body within sensors.proximity_radius_m, nearest first, no ids; bearings as the camera's
     proximity: tuple[tuple[float, float], ...] = ()
+
+    def __post_init__(self):
+        if type(self.receptions) is not Receptions:
+            object.__setattr__(self, "receptions", Receptions.of(self.receptions))
 
 
 @dataclass(frozen=True)
@@ -249,6 +255,8 @@ def schema_name(cls_or_msg) -> str:
 
 
 def _plain(value):
+    if isinstance(value, Receptions):
+        return [_plain(r) for r in value]
     if isinstance(value, Reception):
         return [value.sender, value.rss, value.psi, value.theta, value.v, value.phi, value.tau1, value.tau2]
     if isinstance(value, (tuple, list)):
@@ -269,10 +277,17 @@ def encode(msg, seq: int = 0, stamp_ns: int = 0) -> bytes:
     cls = type(msg)
     body = {"schema": _SCHEMA_NAMES[cls], "version": SCHEMA_VERSION, "seq": int(seq), "stamp_ns": int(stamp_ns)}
     for name in _FIELD_NAMES[cls]:
-        # msgpack packs tuples (Reception packets are named tuples) as arrays itself:
-        # the bytes equal packb of `to_wire(msg)`
+        # msgpack packs tuples as arrays itself, and a Receptions block as a bin (_packed):
+        # the bytes equal packb of `to_wire(msg)` but for that block
         body[name] = getattr(msg, name)
-    return msgpack.packb(body, use_bin_type=True)
+    return msgpack.packb(body, use_bin_type=True, default=_packed)
+
+
+def _packed(value):
+    """msgpack's hook for the types it does not know: Sense.receptions as its bin."""
+    if type(value) is Receptions:
+        return value.array.astype("<f8", copy=False).tobytes()
+    raise TypeError(f"cannot encode {type(value).__name__}")
 
 
 # ---------------------------------------------------------------- validation
@@ -349,33 +364,38 @@ def _str(v, path, choices=None, max_len=256) -> str:
     return v
 
 
-_AS_RECEPTION = functools.partial(tuple.__new__, Reception)
+_PACKET_BYTES = 8 * RECEPTION_FIELDS
+# |value| bounds of a packet's items: sender id, signal strength, then the 6 other floats
+_PACKET_LIMITS = np.array([MAX_ROBOT_ID, MAX_RSS_DB] + [MAX_ABS] * (RECEPTION_FIELDS - 2))
 
 
-def _receptions(v) -> tuple[Reception, ...]:
-    """Sense.receptions. Fast path for a well-formed list (every packet 8 items: an int
-    sender >= 0, then 7 finite floats within +-MAX_ABS, the signal strength within
-    +-MAX_RSS_DB), checked a whole list at a time by C-level builtins instead of per item
-    (62 packets: 75 us instead of ~90; the whole Sense decode 117 -> 103 us; issue 15); anything else goes item by item
-    through `_reception`, which names the offending item."""
-    if type(v) is list and 0 < len(v) <= MAX_ITEMS and set(map(type, v)) == {list} and set(map(len, v)) == {8}:
-        senders = [r[0] for r in v]
-        if set(map(type, senders)) == {int} and min(senders) >= 0:
-            flat = list(itertools.chain.from_iterable(r[1:] for r in v))
-            if set(map(type, flat)) == {float}:
-                try:
-                    finite = math.isfinite(math.fsum(flat))  # NaN or +-inf anywhere: not finite
-                except (ValueError, OverflowError):  # inf - inf
-                    finite = False
-                rss = flat[0::7]
-                if (finite and -MAX_ABS <= min(flat) and max(flat) <= MAX_ABS
-                        and -MAX_RSS_DB <= min(rss) and max(rss) <= MAX_RSS_DB):
-                    return tuple(map(_AS_RECEPTION, v))
-    return tuple(_reception(r, f"receptions[{i}]") for i, r in enumerate(_list(v, "receptions")))
+def _receptions(v) -> Receptions:
+    """Sense.receptions: the bin of the wire (the (M, 8) float64 block, checked a whole block
+    at a time by numpy: ~10 us for 31 packets instead of ~45 for a list of lists; issue 15),
+    or a list of 8-item lists (recordings, JSON). Every packet: a sender id, an integer in
+    [0, MAX_ROBOT_ID], then 7 finite floats within +-MAX_ABS, the signal strength within
+    +-MAX_RSS_DB. A bad value is named by its packet and item."""
+    if type(v) is bytes:
+        if len(v) % _PACKET_BYTES or len(v) // _PACKET_BYTES > MAX_ITEMS:
+            raise _fail("receptions", f"expected at most {MAX_ITEMS} packets of {_PACKET_BYTES} bytes "
+                        f"(8 little-endian float64)", f"<{len(v)} bytes>")
+        if not v:
+            return NO_RECEPTIONS
+        a = np.frombuffer(v, dtype="<f8").astype(np.float64).reshape(-1, RECEPTION_FIELDS)
+        s = a[:, 0]
+        if (np.abs(a) <= _PACKET_LIMITS).all() and s.min() >= 0 and (np.floor(s) == s).all():  # NaN fails <=
+            return Receptions(a)
+        rows = a.tolist()
+        for i, row in enumerate(rows):  # name the first bad item
+            if not (0 <= row[0] <= MAX_ROBOT_ID and math.floor(row[0]) == row[0]):
+                raise _fail(f"receptions[{i}][0]", f"sender id must be an integer in [0, {MAX_ROBOT_ID}]", row[0])
+            _reception([int(row[0]), *row[1:]], f"receptions[{i}]")
+        raise _fail("receptions", "malformed packets", f"<{len(v)} bytes>")  # not reached
+    return Receptions.of([_reception(r, f"receptions[{i}]") for i, r in enumerate(_list(v, "receptions"))])
 
 
 def _reception(v, path) -> Reception:
-    if type(v) is list and len(v) == 8 and type(v[0]) is int and v[0] >= 0:  # fast path
+    if type(v) is list and len(v) == 8 and type(v[0]) is int and 0 <= v[0] <= MAX_ROBOT_ID:  # fast path
         for x in v[1:]:
             if type(x) is not float or not -MAX_ABS <= x <= MAX_ABS:
                 break
@@ -384,8 +404,8 @@ def _reception(v, path) -> Reception:
                 return Reception(*v)
     items = _list(v, path, 8)
     sender = _int(items[0], f"{path}[0]")
-    if sender < 0:
-        raise _fail(f"{path}[0]", "sender id must be >= 0", sender)
+    if not 0 <= sender <= MAX_ROBOT_ID:
+        raise _fail(f"{path}[0]", f"sender id must be an integer in [0, {MAX_ROBOT_ID}]", sender)
     f = [_float(x, f"{path}[{i + 1}]") for i, x in enumerate(items[1:])]
     if not -MAX_RSS_DB <= f[0] <= MAX_RSS_DB:
         raise _fail(f"{path}[1]", f"signal strength outside +-{MAX_RSS_DB:g} dB", f[0])

@@ -23,9 +23,11 @@ millisecond); hypothesis still draws an input of its own in every example.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import random
+import re
 import struct
 
 import msgpack
@@ -485,6 +487,33 @@ def test_envelopes_and_schema_versions_are_refused():
                     assert f"'{key}'" in str(exc)
                 else:
                     raise AssertionError(f"{type(msg).__name__} with {key} = {value!r} was accepted")
+
+
+def test_the_receptions_block_is_checked_packet_by_packet():
+    """Not random: Sense.receptions travels as a bin of (M, 8) little-endian float64
+    (protocol module docstring); each bad value in it is refused naming its packet and item,
+    a bin of the wrong length is refused, and the list form decodes to the same Sense."""
+    recs = (_REC, Reception(5, -40.0, -1.0, 0.3, 0.4, 0.1, -0.2, 0.3), Reception(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    msg = dataclasses.replace(VALID[0], receptions=recs)
+    d = wire(msg)
+    block = np.frombuffer(d["receptions"], dtype="<f8").reshape(3, 8)
+    np.testing.assert_array_equal(block, np.array(recs, dtype=float))  # the layout, row by row
+    bad = [(0, math.nan), (0, -1.0), (0, 2.5), (0, P.MAX_ROBOT_ID + 1.0), (0, math.inf),
+           (1, P.MAX_RSS_DB * 1.01), (1, math.nan), (2, -math.inf), (4, P.MAX_ABS * 2), (7, math.nan)]
+    for i in range(3):
+        for j, value in bad:
+            b = block.copy()
+            b[i, j] = value
+            with pytest.raises(P.ProtocolError, match=re.escape(f"field 'receptions[{i}][{j}]'")):
+                P.decode(pack({**d, "receptions": b.astype("<f8").tobytes()}), P.Sense)
+    for length in (1, 63, 65, 64 * (P.MAX_ITEMS + 1)):
+        with pytest.raises(P.ProtocolError, match="field 'receptions'"):
+            P.decode(pack({**d, "receptions": bytes(length)}), P.Sense)
+    got, _, _ = P.decode(pack({**d, "receptions": [list(r) for r in recs]}), P.Sense)
+    assert got == msg and list(got.receptions) == list(recs)
+    assert type(got.receptions[0].sender) is int
+    empty, _, _ = P.decode(pack({**d, "receptions": b""}), P.Sense)
+    assert len(empty.receptions) == 0 and not empty.receptions
 
 
 def _byte_mutants(data: bytes, rng: np.random.Generator, n: int) -> list[bytes]:

@@ -54,17 +54,6 @@ def random_bank(rng, M: int, compiled: bool) -> TeammateBank:
     return bank
 
 
-def measurements(rng, bank):
-    zs, taus = [], []
-    for row in bank.x:
-        R = float(np.hypot(row[0], row[2])) * (1 + 0.05 * rng.normal())
-        psi = float(np.arctan2(row[2], row[0]) + 0.05 * rng.normal())
-        rss = S.p0 + S.alpha * np.log(R)
-        zs.append(_teammate_z_list(rss, psi, row[4] + 0.05 * rng.normal(), row[6] + 0.02 * rng.normal(), row[7]))
-        taus.append((float(rng.normal(0, 0.3)), float(rng.normal(0, 0.4))))
-    return zs, taus
-
-
 def assert_close(a, b, tol):
     a, b = np.asarray(a), np.asarray(b)
     scale = max(1.0, float(np.max(np.abs(b))))
@@ -93,14 +82,16 @@ def assert_same_outcome(got, ref) -> None:
 
 @pytest.mark.parametrize("M", [1, 3, 7, 31])
 def test_one_step_of_the_kernel_equals_the_reference_path(M):
+    """The usual tick (every teammate heard once, in order) through bank._step: the compiled
+    path (bank_update_predict_raw) against the numpy reference path (_update_predict)."""
     rng = np.random.default_rng(100 + M)
     for _ in range(20):
         ref, jit = random_bank(rng, M, False), random_bank(np.random.default_rng(0), M, True)
         jit.x, jit.P = ref.x.copy(), ref.P.copy()
-        zs, taus = measurements(rng, ref)
+        recs = receptions_for(rng, ref)
         acc = (float(rng.normal(0, 0.2)), float(rng.normal(0, 0.2)))
-        ref._update_predict(zs, taus, acc, None)
-        jit._update_predict(zs, taus, acc, None)
+        ref._step(1.0, recs, (0.0, 0.0), acc, None)
+        jit._step(1.0, recs, (0.0, 0.0), acc, None)
         assert_close(jit.x, ref.x, STEP_TOL)
         assert_close(jit.P, ref.P, STEP_TOL)
         np.testing.assert_array_equal(jit.tau, ref.tau)
@@ -122,7 +113,8 @@ def receptions_for(rng, bank) -> list[Reception]:
 def test_the_usual_tick_from_the_receptions_equals_the_kernel_on_z_bit_for_bit(M):
     """bank._step's usual tick hands the receptions' fields to the kernel as they came
     (bank_update_predict_raw forms z and tau there): the same floats as forming z with
-    _teammate_z_list in Python and calling bank_update_predict."""
+    _teammate_z_list in Python, as the reference path does, and calling the kernel's inner
+    step (_kernels_jit.bank_update_predict) on it."""
     rng = np.random.default_rng(300 + M)
     for _ in range(10):
         a = random_bank(rng, M, True)
@@ -131,11 +123,16 @@ def test_the_usual_tick_from_the_receptions_equals_the_kernel_on_z_bit_for_bit(M
         recs = receptions_for(rng, a)
         acc = (float(rng.normal(0, 0.2)), float(rng.normal(0, 0.2)))
         a._step(1.0, recs, (0.0, 0.0), acc, None)
-        zs = [_teammate_z_list(r.rss, r.psi, r.theta, r.v, r.phi) for r in recs]
-        b._update_predict(zs, [(r.tau1, r.tau2) for r in recs], acc, None)
-        np.testing.assert_array_equal(a.x, b.x)
-        np.testing.assert_array_equal(a.P, b.P)
-        np.testing.assert_array_equal(a.tau, b.tau)
+        from agent import _kernels_jit  # numba: only where the kernels run (see pytestmark)
+
+        zs = np.array([_teammate_z_list(r.rss, r.psi, r.theta, r.v, r.phi) for r in recs])
+        tau = np.array([(r.tau1, r.tau2) for r in recs])
+        x_out, P_out = np.empty((M, 8)), np.empty((M, 8, 8))
+        assert _kernels_jit.bank_update_predict(b.x, b.P, zs, tau, acc[0], acc[1], b._k_sensor, b._k_robot, DT,
+                                                b.Q, x_out, P_out)
+        np.testing.assert_array_equal(a.x, x_out)
+        np.testing.assert_array_equal(a.P, P_out)
+        np.testing.assert_array_equal(a.tau, tau)
 
 
 def test_a_usual_tick_the_kernel_declines_runs_the_reference_path():
@@ -148,19 +145,8 @@ def test_a_usual_tick_the_kernel_declines_runs_the_reference_path():
         bank.x[1, 0] = bank.x[1, 2] = 0.0
         out.append(outcome(lambda: bank._step(1.0, recs, (0.0, 0.0), (0.1, -0.1), None), lambda: (bank.x, bank.P)))
     assert_same_outcome(out[1], out[0])
-
-
-def test_a_covariance_the_kernel_cannot_factor_falls_back_to_the_reference_path():
-    """A teammate estimated at range 0 (S is NaN): the kernel declines and the reference
-    path runs, so the result is exactly what it was before the kernels existed (here NaN
-    for that filter, which the Brain then counts as a non-finite command)."""
-    out = []
-    for compiled in (False, True):
-        bank = random_bank(np.random.default_rng(5), 2, compiled)
-        bank.x[1, 0] = bank.x[1, 2] = 0.0
-        zs, taus = measurements(np.random.default_rng(6), random_bank(np.random.default_rng(4), 2, False))
-        out.append(outcome(lambda: bank._update_predict(zs, taus, (0.0, 0.0), None), lambda: (bank.x, bank.P)))
-    assert_same_outcome(out[1], out[0])
+    # exactly what it was before the kernels existed: here NaN for that filter (S is NaN),
+    # which the Brain then counts as a non-finite command
     assert isinstance(out[0], type) or not np.isfinite(out[0][0]).all()
 
 
@@ -308,15 +294,15 @@ def test_a_kernel_numba_cannot_compile_turns_the_kernels_off_and_the_bank_still_
     def broken(*args):
         raise TypingError("stand-in for a compile failure")
 
-    monkeypatch.setitem(kernels._state, "bank_update_predict", broken)
+    monkeypatch.setitem(kernels._state, "bank_update_predict_raw", broken)
     monkeypatch.setitem(kernels._state, "ok", True)
     monkeypatch.setitem(kernels._state, "reason", "")
     rng = np.random.default_rng(11)
     jit, ref = random_bank(rng, 4, True), random_bank(np.random.default_rng(0), 4, False)
     ref.x, ref.P = jit.x.copy(), jit.P.copy()
-    zs, taus = measurements(rng, ref)
-    jit._update_predict(zs, taus, (0.1, -0.1), None)
-    ref._update_predict(zs, taus, (0.1, -0.1), None)
+    recs = receptions_for(rng, ref)
+    jit._step(1.0, recs, (0.0, 0.0), (0.1, -0.1), None)
+    ref._step(1.0, recs, (0.0, 0.0), (0.1, -0.1), None)
     np.testing.assert_array_equal(jit.x, ref.x)  # the reference path ran
     np.testing.assert_array_equal(jit.P, ref.P)
     assert not kernels.available() and "failed to compile" in kernels.why_not()

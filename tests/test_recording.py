@@ -43,7 +43,7 @@ import numpy as np
 import pytest
 
 from agent import protocol as P
-from agent.estimate import Reception
+from agent.estimate import Reception, Receptions
 from agent.params import Scenario
 from agent.scenario import scenario_to_dict
 from tests.runtime_helpers import (
@@ -210,6 +210,8 @@ def _f32(v):
         return tuple(_f32(x) for x in v)
     if isinstance(v, Reception):
         return Reception(v.sender, *(_f32(getattr(v, f)) for f in ("rss", "psi", "theta", "v", "phi", "tau1", "tau2")))
+    if isinstance(v, Receptions):
+        return Receptions.of([_f32(r) for r in v])
     return v
 
 

@@ -228,9 +228,10 @@ def test_agent_never_imports_world_or_tools_and_zenoh_only_in_node():
 
 
 # world may take from agent: the car (one copy of the physics), the parameters, the protocol
-# and the Reception type of the radio medium; nothing else (no controller, no filters).
+# and the Reception types of the radio medium; nothing else (no controller, no filters).
 # Its process shell (world/node.py) also uses the scenario codec and the session settings.
 ALLOWED_FROM_AGENT = {"agent.model", "agent.params", "agent.protocol", "agent.estimate"}
+RECEPTION_NAMES = {"Reception", "Receptions", "NO_RECEPTIONS", "RECEPTION_FIELDS"}
 ALLOWED_IN_SHELL = {"agent.scenario", "agent.transport"}
 
 
@@ -246,6 +247,6 @@ def test_world_uses_only_the_model_params_protocol_and_reception_from_agent():
                 continue
             if mod not in ALLOWED_FROM_AGENT and not (f.name == "node.py" and mod in ALLOWED_IN_SHELL):
                 violations.append((f.name, mod))
-            elif mod == "agent.estimate" and not set(names) <= {"Reception"}:
+            elif mod == "agent.estimate" and not set(names) <= RECEPTION_NAMES:
                 violations.append((f.name, mod, names))
     assert violations == []

@@ -71,7 +71,7 @@ import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from agent import protocol as P
-from agent.estimate import Reception
+from agent.estimate import Reception, Receptions
 
 PACKAGE = "hunt"
 FILE_NAME = "hunt.proto"
@@ -139,6 +139,8 @@ def _kind(type_name: str, name: str, tp) -> int:
         elif all(a is float for a in args):
             return _FLOATS
         raise TypeError(f"no protobuf mapping for {type_name}.{name}: {tp!r}")
+    if tp is Receptions:
+        return _RECEPTIONS
     simple = {int: _INT, bool: _BOOL, float: _FLOAT, str: _STR, dict: _JSON}
     if tp in simple:
         return simple[tp]
@@ -418,7 +420,7 @@ def _compile_sense():
                 used[i] = 0.0  # too large for the grid: 32-bit floats
         rs = msg.receptions
         if rs:
-            a = np.array([(r.rss, r.psi, r.theta, r.v, r.phi, r.tau1, r.tau2) for r in rs])
+            a = rs.array[:, 1:]  # rss, psi, theta, v, phi, tau1, tau2 (estimate.Receptions)
             key = steps[first_rx:first_rx + len(names)]
             inv = inv_cache.get(key)
             if inv is None:
@@ -428,7 +430,7 @@ def _compile_sense():
             q = np.rint(a * inv)
             fits = (np.abs(q).max(axis=0) <= MAX_Q).tolist()
             qcols = q.astype(np.int64).T.tolist()
-            pb = cls(reception_sender=[r.sender for r in rs])
+            pb = cls(reception_sender=rs.senders())
             for j, i in enumerate(rx):
                 if steps[i] and fits[j]:
                     getattr(pb, rx_q[j]).extend(qcols[j])

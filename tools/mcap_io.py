@@ -57,7 +57,7 @@ from mcap.stream_reader import MAGIC_SIZE, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 
 from agent import protocol as P
-from agent.estimate import Reception
+from agent.estimate import Reception, Receptions
 from agent.params import Scenario
 from agent.scenario import scenario_from_dict, scenario_to_dict
 from tools import hunt_pb as HPB
@@ -185,6 +185,8 @@ def _type_schema(tp, nan_ok: bool) -> dict:
         if all(i == items[0] for i in items):
             return {"type": "array", "items": items[0], "minItems": len(items), "maxItems": len(items)}
         return {"type": "array", "prefixItems": items, "items": False, "minItems": len(items)}
+    if tp is Receptions:  # a block of packets: on JSON, a list of them, as it always was
+        return _type_schema(tuple[Reception, ...], nan_ok)
     if tp is Reception:
         names = list(Reception._fields)
         return {

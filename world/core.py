@@ -16,13 +16,12 @@ sensor noise stream of no robot.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import numpy as np
 
 from agent import model
-from agent.estimate import Reception
+from agent.estimate import NO_RECEPTIONS, RECEPTION_FIELDS, Receptions
 from agent.params import Scenario
 from agent.protocol import Radio, Sense
 from world import collide, sensors
@@ -55,11 +54,12 @@ class World:
         self.target = np.array(sc.initial.target, dtype=float)
         self.rng_target = generator(self.seed, KEY_TARGET)
         self.rng_sensors: dict[int, np.random.Generator] = {}
-        self.pending: dict[int, list[Reception]] = {}
+        # receiver -> its packets for the next sense, as (c, 8) blocks of Receptions rows
+        self.pending: dict[int, list[np.ndarray]] = {}
         self.rejected_commands = 0
         self.rng_radio: dict[int, np.random.Generator] = {}
         # delayed packets: delivery tick -> receiver -> receptions (radio.delay_ticks > 0)
-        self.in_flight: dict[int, dict[int, list[Reception]]] = {}
+        self.in_flight: dict[int, dict[int, list[np.ndarray]]] = {}
         # packets the medium did not deliver, by cause (a packet is counted once, first cause)
         self.radio_lost = {"loss": 0, "range": 0, "partition": 0}
         self.radio_delivered = 0
@@ -126,11 +126,11 @@ class World:
             d.pop(robot, None)
         self.in_contact = {p for p in self.in_contact if robot not in p}
         for lst in self.pending.values():
-            lst[:] = [r for r in lst if r.sender != robot]
+            lst[:] = [b[b[:, 0] != robot] for b in lst]
         for by_receiver in self.in_flight.values():
             by_receiver.pop(robot, None)
             for lst in by_receiver.values():
-                lst[:] = [r for r in lst if r.sender != robot]
+                lst[:] = [b[b[:, 0] != robot] for b in lst]
 
     def ids(self) -> list[int]:
         return sorted(self.robots)
@@ -169,7 +169,7 @@ class World:
                 # sensors.camera then sensors.tracer, their normals drawn in one call
                 camera=sensors._camera(rxy, txy, w[: sensors.CAMERA_NORMALS], s),
                 tracer=sensors._tracer(rxy, txy, w[sensors.CAMERA_NORMALS :], s),
-                receptions=tuple(self.pending[i]),
+                receptions=_block(self.pending[i]),
                 n_alive=n,
                 proximity=prox.get(i, ()),
             )
@@ -318,20 +318,22 @@ class World:
         out[:, 1] = np.arctan2(dy, dx) + s.sigma_psi * W[:, 1]
         sig = np.array([s.sigma_theta, s.sigma_v, s.sigma_phi, s.sigma_tau, s.sigma_tau])
         out[:, 2:] = pay + sig * W[:, 2:]
-        names = [senders[n] for n in S.tolist()]
-        # (sender, 7 floats) tuples made by zip, typed by tuple.__new__: no Python per packet
-        packets = list(map(functools.partial(tuple.__new__, Reception), zip(names, *out.T.tolist())))
+        # the packets as Receptions rows, (sender, 7 floats): no Python object per packet
+        block = np.empty((len(S), RECEPTION_FIELDS))
+        block[:, 0] = np.array(senders, dtype=float)[S]
+        block[:, 1:] = out
+        names = [senders[n] for n in S.tolist()] if faulty else None
         pos = 0
         for i, c in zip(receivers, counts):
             if f.delay_ticks:
                 pending = self.in_flight.setdefault(self.k + 1 + f.delay_ticks, {}).setdefault(i, [])
             else:
                 pending = self.pending[i]
-            mine = packets[pos:pos + c]
+            mine = block[pos:pos + c]
             if faulty:
                 keep = self._survivors(i, names[pos:pos + c], xy, cuts)
-                mine = [p for p, kept in zip(mine, keep) if kept]
-            pending.extend(mine)
+                mine = mine[np.array(keep, dtype=bool)]
+            pending.append(mine)
             self.radio_delivered += len(mine)
             pos += c
 
@@ -348,9 +350,9 @@ class World:
             names = [senders[n] for n in idx]
             keep = self._survivors(i, names, xy, cuts) if faulty else None
             rx = xy[i]
-            for q, (n, j) in enumerate(zip(idx, names)):
-                if keep is None or keep[q]:
-                    pending.append(sensors._reception(rx, xy[j], j, payload[n], w[q], s))
+            mine = [sensors._reception(rx, xy[j], j, payload[n], w[q], s)
+                    for q, (n, j) in enumerate(zip(idx, names)) if keep is None or keep[q]]
+            pending.append(Receptions.of(mine).array)
             self.radio_delivered += len(idx) if keep is None else sum(keep)
 
     def _survivors(self, i: int, senders: list[int], xy: dict, cuts: list) -> list[bool]:
@@ -531,3 +533,10 @@ class World:
         xy = [(X[0], X[2]) for X in (self.robots[i].tolist() for i in ids)]
         tx, _, ty, _ = self.target.tolist()
         return np.array(_escape_force_xy(xy, tx, ty))
+
+
+def _block(chunks: list[np.ndarray]) -> Receptions:
+    """A receiver's pending blocks as one Receptions (in the order they were delivered)."""
+    if not chunks:
+        return NO_RECEPTIONS
+    return Receptions(chunks[0] if len(chunks) == 1 else np.concatenate(chunks))
