@@ -366,6 +366,7 @@ def _str(v, path, choices=None, max_len=256) -> str:
 
 _PACKET_BYTES = 8 * RECEPTION_FIELDS
 # |value| bounds of a packet's items: sender id, signal strength, then the 6 other floats
+_FEW_PACKETS = 6  # up to this many packets the block is checked as floats, not by numpy
 _PACKET_LIMITS = np.array([MAX_ROBOT_ID, MAX_RSS_DB] + [MAX_ABS] * (RECEPTION_FIELDS - 2))
 
 
@@ -382,9 +383,21 @@ def _receptions(v) -> Receptions:
         if not v:
             return NO_RECEPTIONS
         a = np.frombuffer(v, dtype="<f8").astype(np.float64).reshape(-1, RECEPTION_FIELDS)
-        s = a[:, 0]
-        if (np.abs(a) <= _PACKET_LIMITS).all() and s.min() >= 0 and (np.floor(s) == s).all():  # NaN fails <=
-            return Receptions(a)
+        if len(a) <= _FEW_PACKETS:  # numpy's per-call cost loses on a few packets: floats
+            x = a.ravel().tolist()
+            s, rss, rest = x[0::8], x[1::8], [y for n in range(2, 8) for y in x[n::8]]
+            try:
+                finite = math.isfinite(math.fsum(x))  # NaN or +-inf anywhere: not finite
+            except (ValueError, OverflowError):  # inf - inf
+                finite = False
+            if (finite and min(s) >= 0 and max(s) <= MAX_ROBOT_ID and all(map(float.is_integer, s))
+                    and -MAX_RSS_DB <= min(rss) and max(rss) <= MAX_RSS_DB
+                    and -MAX_ABS <= min(rest) and max(rest) <= MAX_ABS):
+                return Receptions(a)
+        else:
+            s = a[:, 0]
+            if (np.abs(a) <= _PACKET_LIMITS).all() and s.min() >= 0 and (np.floor(s) == s).all():  # NaN fails <=
+                return Receptions(a)
         rows = a.tolist()
         for i, row in enumerate(rows):  # name the first bad item
             if not (0 <= row[0] <= MAX_ROBOT_ID and math.floor(row[0]) == row[0]):

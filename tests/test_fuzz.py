@@ -489,18 +489,21 @@ def test_envelopes_and_schema_versions_are_refused():
                     raise AssertionError(f"{type(msg).__name__} with {key} = {value!r} was accepted")
 
 
-def test_the_receptions_block_is_checked_packet_by_packet():
+@pytest.mark.parametrize("M", [3, 20])  # the float checks of a few packets, and numpy's
+def test_the_receptions_block_is_checked_packet_by_packet(M):
     """Not random: Sense.receptions travels as a bin of (M, 8) little-endian float64
     (protocol module docstring); each bad value in it is refused naming its packet and item,
     a bin of the wrong length is refused, and the list form decodes to the same Sense."""
-    recs = (_REC, Reception(5, -40.0, -1.0, 0.3, 0.4, 0.1, -0.2, 0.3), Reception(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    assert 3 <= P._FEW_PACKETS < 20
+    recs = (_REC, Reception(5, -40.0, -1.0, 0.3, 0.4, 0.1, -0.2, 0.3)) + tuple(
+        Reception(n, -float(n), 0.1 * n, 0.0, 0.0, 0.0, 0.0, 0.0) for n in range(M - 2))
     msg = dataclasses.replace(VALID[0], receptions=recs)
     d = wire(msg)
-    block = np.frombuffer(d["receptions"], dtype="<f8").reshape(3, 8)
+    block = np.frombuffer(d["receptions"], dtype="<f8").reshape(M, 8)
     np.testing.assert_array_equal(block, np.array(recs, dtype=float))  # the layout, row by row
     bad = [(0, math.nan), (0, -1.0), (0, 2.5), (0, P.MAX_ROBOT_ID + 1.0), (0, math.inf),
            (1, P.MAX_RSS_DB * 1.01), (1, math.nan), (2, -math.inf), (4, P.MAX_ABS * 2), (7, math.nan)]
-    for i in range(3):
+    for i in (0, 1, M - 1):
         for j, value in bad:
             b = block.copy()
             b[i, j] = value

@@ -341,19 +341,28 @@ class World:
         """`radio` packet by packet with sensors._reception (math on floats), for few pairs."""
         s, f = self.sc.sensors, self.sc.radio
         payload = [(r.theta, r.v, r.phi, r.tau[0], r.tau[1]) for r in by_sender]
+        flat, counts = [], []  # every receiver's packets as one block's items, sliced below
         for i, idx, w in zip(receivers, heard, draws):
-            if f.delay_ticks:
-                pending = self.in_flight.setdefault(self.k + 1 + f.delay_ticks, {}).setdefault(i, [])
-            else:
-                pending = self.pending[i]
             idx, w = idx.tolist(), w.tolist()
             names = [senders[n] for n in idx]
             keep = self._survivors(i, names, xy, cuts) if faulty else None
             rx = xy[i]
-            mine = [sensors._reception(rx, xy[j], j, payload[n], w[q], s)
-                    for q, (n, j) in enumerate(zip(idx, names)) if keep is None or keep[q]]
-            pending.append(Receptions.of(mine).array)
-            self.radio_delivered += len(idx) if keep is None else sum(keep)
+            c = 0
+            for q, (n, j) in enumerate(zip(idx, names)):
+                if keep is None or keep[q]:
+                    flat.extend(sensors._reception(rx, xy[j], j, payload[n], w[q], s))
+                    c += 1
+            counts.append(c)
+        block = np.array(flat, dtype=float).reshape(-1, RECEPTION_FIELDS)
+        pos = 0
+        for i, c in zip(receivers, counts):
+            if f.delay_ticks:
+                pending = self.in_flight.setdefault(self.k + 1 + f.delay_ticks, {}).setdefault(i, [])
+            else:
+                pending = self.pending[i]
+            pending.append(block[pos:pos + c])
+            self.radio_delivered += c
+            pos += c
 
     def _survivors(self, i: int, senders: list[int], xy: dict, cuts: list) -> list[bool]:
         """Per packet to receiver i (senders in order): True if the radio faults let it through.
