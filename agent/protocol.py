@@ -365,8 +365,8 @@ def _str(v, path, choices=None, max_len=256) -> str:
 
 
 _PACKET_BYTES = 8 * RECEPTION_FIELDS
-# |value| bounds of a packet's items: sender id, signal strength, then the 6 other floats
 _FEW_PACKETS = 6  # up to this many packets the block is checked as floats, not by numpy
+# |value| bounds of a packet's items: sender id, signal strength, then the 6 other floats
 _PACKET_LIMITS = np.array([MAX_ROBOT_ID, MAX_RSS_DB] + [MAX_ABS] * (RECEPTION_FIELDS - 2))
 
 
@@ -384,8 +384,8 @@ def _receptions(v) -> Receptions:
             return NO_RECEPTIONS
         a = np.frombuffer(v, dtype="<f8").astype(np.float64).reshape(-1, RECEPTION_FIELDS)
         if len(a) <= _FEW_PACKETS:  # numpy's per-call cost loses on a few packets: floats
-            x = a.ravel().tolist()
-            s, rss, rest = x[0::8], x[1::8], [y for n in range(2, 8) for y in x[n::8]]
+            x, F = a.ravel().tolist(), RECEPTION_FIELDS
+            s, rss, rest = x[0::F], x[1::F], [y for n in range(2, F) for y in x[n::F]]
             try:
                 finite = math.isfinite(math.fsum(x))  # NaN or +-inf anywhere: not finite
             except (ValueError, OverflowError):  # inf - inf
