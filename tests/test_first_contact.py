@@ -26,9 +26,11 @@ import time
 
 import numpy as np
 import pytest
+import zenoh
 
-from tests.runtime_helpers import REPO, Procs, descendants_of, loopback_endpoint, no_traceback, proc_role, \
-    wait_for
+from agent import protocol as P
+from tests.runtime_helpers import REPO, ClockWatch, Procs, client_session, descendants_of, loopback_endpoint, \
+    no_traceback, proc_role, wait_for
 from tools.acl import credential_users, write_credentials_dir
 from tools.mcap_io import open_recording
 
@@ -124,15 +126,33 @@ def test_the_world_dying_during_the_run_ends_hunt_up_at_once(procs, run_name):
 
 @pytest.mark.slow
 def test_the_world_dying_after_the_run_ends_hunt_up_at_once(procs, run_name):
-    # the world is frozen as soon as it says the run is done (it then lingers 0.2 s), and killed
-    up = _up(procs, run_name, "--duration", "5")
+    # the world is frozen as soon as its final clock ("done") has left it (it then lingers
+    # 0.2 s), and killed. Its "done" log line alone is not enough: the clock is put just
+    # before it, and a world frozen at once under load had not yet sent it (CI, once)
+    ep = loopback_endpoint()
+    up = _up(procs, run_name, "--duration", "5", "--listen", ep, "--no-auth")
     world = _world_of(up, procs)
-    wait_for(lambda: f"run '{run_name}' done:" in up.stderr(), START_TIMEOUT_S, "the run to end", poll_s=POLL_S)
-    os.kill(world, signal.SIGSTOP)
+    session = wait_for(lambda: _session_or_none(ep), START_TIMEOUT_S, "a session on hunt up's router")
+    try:
+        watch = ClockWatch()
+        sub = session.declare_subscriber(P.key_world(run_name, "clock"), watch.on_clock)
+        watch.wait_until(lambda c: c.state == "done", START_TIMEOUT_S, "the run's final clock")
+        wait_for(lambda: f"run '{run_name}' done:" in up.stderr(), START_TIMEOUT_S, "the run to end", poll_s=POLL_S)
+        os.kill(world, signal.SIGSTOP)
+        sub.undeclare()
+    finally:
+        session.close()
     time.sleep(0.5)  # the launcher has seen the final clock
     t_kill = time.monotonic()
     os.kill(world, signal.SIGKILL)
     _assert_ends_quickly(up, t_kill, "after the run ended")
+
+
+def _session_or_none(endpoint: str):
+    try:
+        return client_session(endpoint)
+    except zenoh.ZError:  # the router is not listening yet
+        return None
 
 
 # ------------------------------------------------------------------ environmental failures
