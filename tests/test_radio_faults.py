@@ -98,6 +98,50 @@ def test_a_robot_that_leaves_takes_its_packets_in_flight_with_it():
     assert heard == {0: [1, 3], 1: [0, 3], 3: [0, 1]}
 
 
+MEDIUM_TOL = 1e-12  # relative: the numpy medium and the packet-by-packet one differ by an ulp of log, atan2
+
+
+@pytest.mark.parametrize("radio", [
+    {},
+    {"loss": 0.3, "max_range_m": 12.0, "partitions": ((0.2, 0.6, (0, 1, 2), (5, 6)),), "delay_ticks": 2},
+], ids=["clean", "loss-range-partition-delay"])
+def test_the_numpy_medium_delivers_what_the_packet_by_packet_one_does(monkeypatch, radio):
+    """8 robots (56 pairs: World.radio's numpy path) against the same world sent packet by
+    packet (RADIO_NUMPY_MIN_PAIRS out of reach), 20 ticks of a spread-out crowd: the same
+    packets to the same receivers in the same order, the same counts of faults, the same
+    generators' states after, the values to an ulp."""
+    import world.core as core
+
+    default = core.RADIO_NUMPY_MIN_PAIRS
+    assert 8 * 7 >= default
+    worlds = []
+    for numpy_path in (True, False):
+        w = _world(8, **radio)
+        for i in range(8):  # 8 bodies 0-21 m apart, so that max_range_m cuts some links
+            w.robots[i][0], w.robots[i][2] = 3.0 * i, 1.5 * (i % 3)
+        worlds.append(w)
+    got = [[], []]
+    for k in range(20):
+        for n, w in enumerate(worlds):
+            monkeypatch.setattr(core, "RADIO_NUMPY_MIN_PAIRS", default if n == 0 else 10**9)
+            senses = w.sense()
+            got[n].append({i: s.receptions for i, s in senses.items()})
+            w.radio([Radio(robot=i, k=k, theta=0.1 * i, v=0.2, phi=-0.1, tau=(0.3, -0.4)) for i in w.ids()])
+            w.step({})
+    a, b = worlds
+    assert sum(len(r) for tick in got[0] for r in tick.values()) > 0
+    for ta, tb in zip(*got):
+        for i in ta:
+            assert ta[i].senders() == tb[i].senders()
+            np.testing.assert_allclose(ta[i].array, tb[i].array, rtol=MEDIUM_TOL, atol=MEDIUM_TOL)
+    assert (a.radio_delivered, a.radio_lost) == (b.radio_delivered, b.radio_lost)
+    if radio:
+        assert all(a.radio_lost[c] > 0 for c in ("loss", "range", "partition")), a.radio_lost
+    for i in range(8):
+        assert a.rng_sensors[i].bit_generator.state == b.rng_sensors[i].bit_generator.state
+        assert a.rng_radio[i].bit_generator.state == b.rng_radio[i].bit_generator.state
+
+
 def test_range_and_partition_cut_the_right_links():
     w = _world(max_range_m=1e-3)
     w.sense()

@@ -322,24 +322,20 @@ class World:
         block = np.empty((len(S), RECEPTION_FIELDS))
         block[:, 0] = np.array(senders, dtype=float)[S]
         block[:, 1:] = out
-        names = [senders[n] for n in S.tolist()] if faulty else None
-        pos = 0
-        for i, c in zip(receivers, counts):
-            if f.delay_ticks:
-                pending = self.in_flight.setdefault(self.k + 1 + f.delay_ticks, {}).setdefault(i, [])
-            else:
-                pending = self.pending[i]
-            mine = block[pos:pos + c]
-            if faulty:
-                keep = self._survivors(i, names[pos:pos + c], xy, cuts)
-                mine = mine[np.array(keep, dtype=bool)]
-            pending.append(mine)
-            self.radio_delivered += len(mine)
-            pos += c
+        if faulty:  # each receiver's survivors, in receiver order (their loss draws too)
+            names = [senders[n] for n in S.tolist()]
+            keep, kept, pos = [], [], 0
+            for i, c in zip(receivers, counts):
+                mine = self._survivors(i, names[pos:pos + c], xy, cuts)
+                keep += mine
+                kept.append(sum(mine))
+                pos += c
+            block, counts = block[np.array(keep, dtype=bool)], kept
+        self._deliver(receivers, counts, block)
 
     def _radio_scalar(self, receivers, heard, draws, senders, by_sender, xy, cuts, faulty) -> None:
         """`radio` packet by packet with sensors._reception (math on floats), for few pairs."""
-        s, f = self.sc.sensors, self.sc.radio
+        s = self.sc.sensors
         payload = [(r.theta, r.v, r.phi, r.tau[0], r.tau[1]) for r in by_sender]
         flat, counts = [], []  # every receiver's packets as one block's items, sliced below
         for i, idx, w in zip(receivers, heard, draws):
@@ -353,11 +349,16 @@ class World:
                     flat.extend(sensors._reception(rx, xy[j], j, payload[n], w[q], s))
                     c += 1
             counts.append(c)
-        block = np.array(flat, dtype=float).reshape(-1, RECEPTION_FIELDS)
+        self._deliver(receivers, counts, np.array(flat, dtype=float).reshape(-1, RECEPTION_FIELDS))
+
+    def _deliver(self, receivers: list[int], counts: list[int], block: np.ndarray) -> None:
+        """Receiver receivers[n] gets the next counts[n] rows of `block` (Receptions rows, in
+        order): with its next sense, or radio.delay_ticks ticks later."""
+        delay = self.sc.radio.delay_ticks
         pos = 0
         for i, c in zip(receivers, counts):
-            if f.delay_ticks:
-                pending = self.in_flight.setdefault(self.k + 1 + f.delay_ticks, {}).setdefault(i, [])
+            if delay:
+                pending = self.in_flight.setdefault(self.k + 1 + delay, {}).setdefault(i, [])
             else:
                 pending = self.pending[i]
             pending.append(block[pos:pos + c])
