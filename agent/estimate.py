@@ -339,7 +339,7 @@ class Receptions:
     Why a block and not a tuple of Reception: the world's medium computes every packet of a
     tick in numpy and the robot's teammate kernel wants them as one array; in between, the
     wire carries the block as one msgpack bin of little-endian float64 (agent.protocol). A
-    tuple per packet cost the world ~1 ms a tick at 48 robots to build and pack, and the
+    tuple per packet cost the world ~2 ms a tick at 48 robots to build and pack, and the
     robot ~50-70 us to validate and repack (issue 15). It reads as a sequence of Reception
     (len, iteration, indexing, equality with a tuple of them), so code that looks at single
     packets is unchanged. The array is never written after construction."""

@@ -372,7 +372,7 @@ _PACKET_LIMITS = np.array([MAX_ROBOT_ID, MAX_RSS_DB] + [MAX_ABS] * (RECEPTION_FI
 
 def _receptions(v) -> Receptions:
     """Sense.receptions: the bin of the wire (the (M, 8) float64 block, checked a whole block
-    at a time by numpy: ~10 us for 31 packets instead of ~45 for a list of lists; issue 15),
+    at a time by numpy: ~10 us for 31 packets instead of ~38 for a list of lists; issue 15),
     or a list of 8-item lists (recordings, JSON). Every packet: a sender id, an integer in
     [0, MAX_ROBOT_ID], then 7 finite floats within +-MAX_ABS, the signal strength within
     +-MAX_RSS_DB. A bad value is named by its packet and item."""
