@@ -375,3 +375,18 @@ def safety(prox, theta, ovx, ovy, team, x_it, has_target, ax, ay, k):  # pragma:
         if m < 0.0 and own_n > 0.0:
             hold = True
     return ax, ay, hold, hit
+
+
+@_jit
+def receptions_check(a, lim):  # pragma: no cover - compiled
+    """The first bad packet of a receptions block a (M, 8), or -1: a packet is good when its
+    sender a[i, 0] is an integer in [0, lim[0]] and every other item has |a[i, j]| <=
+    lim[j] (NaN fails the comparison); protocol._receptions' numpy check, packet by packet."""
+    for i in range(a.shape[0]):
+        s = a[i, 0]
+        if not (0.0 <= s <= lim[0]) or math.floor(s) != s:
+            return i
+        for j in range(1, a.shape[1]):
+            if not abs(a[i, j]) <= lim[j]:
+                return i
+    return -1

@@ -37,7 +37,7 @@ import os
 
 ENV_JIT = "HUNT_JIT"
 # the compiled functions, by their names in agent._kernels_jit and in _state
-KERNELS = ("bank_update_predict_raw", "ekf_update", "safety")
+KERNELS = ("bank_update_predict_raw", "ekf_update", "safety", "receptions_check")
 _OFF = ("0", "false", "no", "off")
 
 _state: dict = {}  # KERNELS once built; "ok"; "reason" why not
@@ -82,6 +82,13 @@ def available() -> bool:
     return _load()
 
 
+def loaded() -> bool:
+    """True when this process has already loaded the kernels (`available()` or `prepare()`
+    ran and they are on); never imports numba. agent.protocol asks this, so that the world,
+    router and recorder, which decode with numpy, never load them."""
+    return _state.get("ok", False)
+
+
 def why_not() -> str:
     """Why the kernels do not run ('' when they do)."""
     _load()
@@ -111,6 +118,13 @@ def safety(prox, theta, ovx, ovy, team, x_it, has_target, ax, ay, k):
     return _call("safety", None, prox, theta, ovx, ovy, team, x_it, has_target, ax, ay, k)
 
 
+def receptions_check(a, lim) -> int | None:
+    """The compiled check of a receptions block (agent._kernels_jit.receptions_check): the
+    first bad packet of a (M, 8), or -1 when every packet is good; None when the kernels are
+    off (the caller checks with numpy)."""
+    return _call("receptions_check", None, a, lim)
+
+
 def warm() -> float:
     """Compile (or load from numba's cache) every kernel now, so that no tick pays for it:
     the first compile takes seconds, far past a lockstep deadline. Returns the seconds it
@@ -130,6 +144,7 @@ def warm() -> float:
     H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
     ekf_update(np.zeros(4), np.eye(4), np.zeros(4), H, np.eye(4), np.empty(4), np.empty((4, 4)))
     safety(np.array([[1.0, 0.0]]), 0.0, 0.0, 0.0, x, np.zeros(4), True, 0.0, 0.0, np.ones(10))
+    receptions_check(np.zeros((1, 8)), np.ones(8))
     return time.perf_counter() - t0 if _state["ok"] else 0.0
 
 

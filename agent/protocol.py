@@ -30,6 +30,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from agent import kernels
 from agent.estimate import NO_RECEPTIONS, RECEPTION_FIELDS, Reception, Receptions
 
 SCHEMA_VERSION = 1
@@ -365,17 +366,22 @@ def _str(v, path, choices=None, max_len=256) -> str:
 
 
 _PACKET_BYTES = 8 * RECEPTION_FIELDS
-_FEW_PACKETS = 6  # up to this many packets the block is checked as floats, not by numpy
+_FEW_PACKETS = 6  # without the kernels, up to this many packets are checked as floats, not by numpy
 # |value| bounds of a packet's items: sender id, signal strength, then the 6 other floats
 _PACKET_LIMITS = np.array([MAX_ROBOT_ID, MAX_RSS_DB] + [MAX_ABS] * (RECEPTION_FIELDS - 2))
 
 
 def _receptions(v) -> Receptions:
     """Sense.receptions: the bin of the wire (the (M, 8) float64 block, checked a whole block
-    at a time by numpy: ~10 us for 31 packets instead of ~38 for a list of lists; issue 15),
-    or a list of 8-item lists (recordings, JSON). Every packet: a sender id, an integer in
-    [0, MAX_ROBOT_ID], then 7 finite floats within +-MAX_ABS, the signal strength within
-    +-MAX_RSS_DB. A bad value is named by its packet and item."""
+    at a time), or a list of 8-item lists (recordings, JSON). Every packet: a sender id, an
+    integer in [0, MAX_ROBOT_ID], then 7 finite floats within +-MAX_ABS, the signal strength
+    within +-MAX_RSS_DB. A bad value is named by its packet and item.
+
+    The block's check: compiled (kernels.receptions_check) in a process that has loaded the
+    kernels, i.e. an agent; else by numpy, or as floats up to _FEW_PACKETS packets. For 31
+    packets ~3 us hot and ~30-45 with the caches evicted compiled, ~16 / ~98 by numpy; for 3
+    packets ~3.5 / ~43 compiled, ~11 / ~83 as floats (issue 15, sessions 12-13); a list of
+    lists ~38 us hot."""
     if type(v) is bytes:
         if len(v) % _PACKET_BYTES or len(v) // _PACKET_BYTES > MAX_ITEMS:
             raise _fail("receptions", f"expected at most {MAX_ITEMS} packets of {_PACKET_BYTES} bytes "
@@ -383,7 +389,11 @@ def _receptions(v) -> Receptions:
         if not v:
             return NO_RECEPTIONS
         a = np.frombuffer(v, dtype="<f8").astype(np.float64).reshape(-1, RECEPTION_FIELDS)
-        if len(a) <= _FEW_PACKETS:  # numpy's per-call cost loses on a few packets: floats
+        bad = kernels.receptions_check(a, _PACKET_LIMITS) if kernels.loaded() else None
+        if bad is not None:
+            if bad < 0:
+                return Receptions(a)
+        elif len(a) <= _FEW_PACKETS:  # numpy's per-call cost loses on a few packets: floats
             x, F = a.ravel().tolist(), RECEPTION_FIELDS
             s, rss, rest = x[0::F], x[1::F], [y for n in range(2, F) for y in x[n::F]]
             try:

@@ -36,6 +36,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from agent import kernels
 from agent import protocol as P
 from agent.estimate import Reception
 from agent.params import Scenario
@@ -489,12 +490,30 @@ def test_envelopes_and_schema_versions_are_refused():
                     raise AssertionError(f"{type(msg).__name__} with {key} = {value!r} was accepted")
 
 
-@pytest.mark.parametrize("M", [3, 20])  # the float checks of a few packets, and numpy's
-def test_the_receptions_block_is_checked_packet_by_packet(M):
+def _check_path(monkeypatch, path: str) -> list:
+    """Make protocol._receptions check a block by `path` ("floats" / "numpy": as in a process
+    without the kernels, e.g. the world or the recorder, up to / above _FEW_PACKETS packets;
+    "kernel", "kernel-few": the compiled check, as in an agent); the list counts the
+    kernel's calls."""
+    calls = []
+    if path in ("kernel", "kernel-few"):
+        if not kernels.available():
+            pytest.skip(f"the kernels are off: {kernels.why_not()}")
+        real = kernels.receptions_check
+        monkeypatch.setattr(kernels, "receptions_check", lambda a, lim: calls.append(len(a)) or real(a, lim))
+    else:
+        monkeypatch.setattr(kernels, "loaded", lambda: False)
+    return calls
+
+
+@pytest.mark.parametrize("M, path", [(3, "floats"), (20, "numpy"), (20, "kernel"), (3, "kernel-few")])
+def test_the_receptions_block_is_checked_packet_by_packet(M, path, monkeypatch):
     """Not random: Sense.receptions travels as a bin of (M, 8) little-endian float64
     (protocol module docstring); each bad value in it is refused naming its packet and item,
-    a bin of the wrong length is refused, and the list form decodes to the same Sense."""
+    a bin of the wrong length is refused, and the list form decodes to the same Sense; by
+    each of the three checks (floats for a few packets, numpy, the compiled one)."""
     assert 3 <= P._FEW_PACKETS < 20
+    calls = _check_path(monkeypatch, path)
     recs = (_REC, Reception(5, -40.0, -1.0, 0.3, 0.4, 0.1, -0.2, 0.3)) + tuple(
         Reception(n, -float(n), 0.1 * n, 0.0, 0.0, 0.0, 0.0, 0.0) for n in range(M - 2))
     msg = dataclasses.replace(VALID[0], receptions=recs)
@@ -517,6 +536,46 @@ def test_the_receptions_block_is_checked_packet_by_packet(M):
     assert type(got.receptions[0].sender) is int
     empty, _, _ = P.decode(pack({**d, "receptions": b""}), P.Sense)
     assert len(empty.receptions) == 0 and not empty.receptions
+    assert (len(calls) >= 30) == path.startswith("kernel")  # the path under test ran (30 bad blocks)
+
+
+def test_the_compiled_receptions_check_decides_as_numpy_does(monkeypatch):
+    """Random: 3000 blocks of 1-40 packets, most with one to three bad values (NaN, +-inf,
+    out of range, a fractional or negative sender, values just inside and just outside each
+    bound), decoded by the compiled check and by numpy: the same accepted blocks, and for
+    the refused ones the same error."""
+    if not kernels.available():
+        pytest.skip(f"the kernels are off: {kernels.why_not()}")
+    rng = np.random.default_rng(13)
+    lim = P._PACKET_LIMITS
+    edges = [math.nan, math.inf, -math.inf, 0.5, -1.0, -0.0]
+    d = wire(VALID[0])
+    outcomes = {"numpy": [], "kernel": []}
+    blocks = []
+    for _ in range(3000):
+        M = int(rng.integers(1, 41))
+        b = rng.uniform(-1.0, 1.0, size=(M, 8)) * lim * 0.999
+        b[:, 0] = rng.integers(0, P.MAX_ROBOT_ID + 1, size=M)
+        for _ in range(int(rng.integers(0, 4))):
+            i, j = int(rng.integers(0, M)), int(rng.integers(0, 8))
+            pick = rng.random()
+            if pick < 0.4:
+                b[i, j] = edges[int(rng.integers(0, len(edges)))]
+            else:  # on either side of the bound
+                b[i, j] = float(rng.choice([-1.0, 1.0])) * lim[j] * float(rng.choice([1.0, 1.0 + 1e-12, 1.5]))
+        blocks.append(pack({**d, "receptions": b.astype("<f8").tobytes()}))
+    for path in outcomes:
+        with monkeypatch.context() as m:
+            _check_path(m, path)
+            for data in blocks:
+                try:
+                    got, _, _ = P.decode(data, P.Sense)
+                    outcomes[path].append(got.receptions.array.tobytes())
+                except P.ProtocolError as exc:
+                    outcomes[path].append(str(exc))
+    refused = sum(isinstance(o, str) for o in outcomes["numpy"])
+    assert 1000 < refused < 2800  # both kinds well represented
+    assert outcomes["kernel"] == outcomes["numpy"]
 
 
 def _byte_mutants(data: bytes, rng: np.random.Generator, n: int) -> list[bytes]:
