@@ -390,3 +390,159 @@ def receptions_check(a, lim):  # pragma: no cover - compiled
             if not abs(a[i, j]) <= lim[j]:
                 return i
     return -1
+
+
+@_jit
+def group_law(team, x_it, atx, aty, R_R, g):  # pragma: no cover - compiled
+    """control.desired_acceleration (Eq 100 with our spring bound, guard and ring slide) on
+    arrays, the same operations in the same order: team (M, >= 4) rows [x_ij, x_dot_ij,
+    y_ij, y_dot_ij, ...]; x_it (4,); (atx, aty) the target's acceleration; g = the control
+    constants of kernels.brain_constants (GL_* there). Returns (ax, ay)."""
+    kp, kd, two_sided, a_s, R_s, guard = g[0], g[1], g[2] > 0.0, g[3], g[4], g[5]
+    slide_k, sin_cone, slide_range = g[6], g[7], g[8]
+    R_t, delta, a_, kp_far, kp_near, kd_far, kd_near = g[9], g[10], g[11], g[12], g[13], g[14], g[15]
+    ax = 0.0
+    ay = 0.0
+    x, xd, y, yd = x_it[0], x_it[1], x_it[2], x_it[3]
+    R_it = math.hypot(x, y)
+    bounded = a_s >= 0.0 and R_it < R_s
+    sx = 0.0
+    sy = 0.0
+    slide = slide_k if R_it > 1e-9 else 0.0
+    R_slide = max(R_R, slide_range)
+    for n in range(team.shape[0]):
+        jx, jxd, jy, jyd = team[n, 0], team[n, 1], team[n, 2], team[n, 3]
+        R = math.hypot(jx, jy)
+        if R > 1e-9 and (two_sided or R < R_R):
+            s = kp * (R - R_R) / R
+            if not bounded:
+                ax += s * jx
+                ay += s * jy
+            else:
+                sx += s * jx
+                sy += s * jy
+                if R < guard and jx * jxd + jy * jyd < 0.0:
+                    gg = kp * (R - guard) / R
+                    ax += gg * jx
+                    ay += gg * jy
+        if slide > 0.0 and R_slide > R > 1e-9:
+            cr = x * jy - y * jx
+            sn = cr / (R_it * R)
+            if abs(sn) < sin_cone and R_it > math.hypot(jx - x, jy - y):
+                k = slide * kp * (R_slide - R) * (1.0 - abs(sn) / sin_cone) / R_it
+                if cr >= 0.0:
+                    tx, ty = y * k, -x * k
+                else:
+                    tx, ty = -y * k, x * k
+                if not bounded:
+                    ax += tx
+                    ay += ty
+                else:
+                    sx += tx
+                    sy += ty
+        ax += kd * jxd
+        ay += kd * jyd
+    if bounded:
+        mag = math.hypot(sx, sy)
+        if mag > a_s:
+            sx *= a_s / mag
+            sy *= a_s / mag
+        ax += sx
+        ay += sy
+    D = R_it - (R_t + delta)  # Eqs 101-103 (control.gain_blend)
+    beta = (1.0 + math.tanh(D * a_ * a_)) / 2.0
+    kp_t = beta * kp_far + (1.0 - beta) * kp_near
+    kd_t = beta * kd_far + (1.0 - beta) * kd_near
+    if R_it > 1e-9:
+        s = kp_t * (R_it - R_t) / R_it
+        ax += s * x
+        ay += s * y
+    ax += kd_t * xd + atx
+    ay += kd_t * yd + aty
+    return ax, ay
+
+
+@_jit
+def brain_tick(bx, bP, raw, tx, tP, prox, inp, kon, Q, tphi, tB, tQ,
+               bx_out, bP_out, tau_out, tx_out, tP_out, out):  # pragma: no cover - compiled
+    """Brain.step's estimation and group law on the usual tick, in one call (issue 15): the
+    target filter's prediction (Eq 88, TargetFilter.predict), the teammate bank's update and
+    prediction from the receptions as they came (bank_update_predict_raw), the target's
+    update with camera and tracer (ekf_update, Eqs 89-92), the escape force and the target's
+    acceleration (Eqs 90, 40), the group law (group_law, Eq 100) and the safety layer
+    (safety). The layouts of inp and kon are kernels.brain_constants' (IN_*, K_*). Writes
+    the filters' new states to the *_out arrays and out = [q_dd_x, q_dd_y, hold, F_x, F_y,
+    nis]; returns 0, or (outputs undefined, nothing else changed) 1 when the bank declines,
+    2 when the target update does, 3 when the safety layer's result is not finite: the
+    caller then runs Brain.step's separate steps, which behave as they always did."""
+    dt = kon[0]
+    apx, apy, vpx, vpy, fx, fy = inp[0], inp[1], inp[2], inp[3], inp[4], inp[5]
+    # target: predict to t_k (Eq 88, as TargetFilter.predict on floats, P by phi P phi' + Q)
+    corr1 = (kon[11] * vpx - apx) * dt
+    corr3 = (kon[11] * vpy - apy) * dt
+    xp = np.empty(4)
+    for r in range(4):
+        c = corr1 if r == 1 else (corr3 if r == 3 else 0.0)
+        xp[r] = (tphi[r, 0] * tx[0] + tphi[r, 1] * tx[1] + tphi[r, 2] * tx[2] + tphi[r, 3] * tx[3]
+                 + (tB[r, 0] * fx + tB[r, 1] * fy) * dt + c)
+    T = np.empty((4, 4))
+    _matmul(tphi, tP, T)
+    Pp = np.empty((4, 4))
+    for i in range(4):
+        for j in range(4):
+            t = 0.0
+            for k in range(4):
+                t += T[i, k] * tphi[j, k]
+            Pp[i, j] = t + tQ[i, j]
+    # teammates: update with tick k-1's receptions, predict to t_k
+    if not bank_update_predict_raw(bx, bP, raw, apx, apy, kon[1:8], kon[8:11], dt, Q, bx_out, bP_out, tau_out):
+        return 1
+    # target: update with camera + tracer (TargetFilter.update; the camera block of R as
+    # estimate._target_R_block)
+    rx, ry = xp[0], xp[2]
+    Rr = math.hypot(rx, ry)
+    sp, sR = kon[12], kon[13]
+    q11, q12 = -ry * sp, rx / Rr * sR
+    q21, q22 = rx * sp, ry / Rr * sR
+    w1, w2 = -ry * sp * sR / Rr, rx * sp * sR / Rr
+    R = np.zeros((4, 4))
+    R[0, 0] = q11 * q11 + q12 * q12 + w1 * w1
+    R[0, 1] = R[1, 0] = q11 * q21 + q12 * q22 + w1 * w2
+    R[1, 1] = q21 * q21 + q22 * q22 + w2 * w2
+    R[2, 2], R[3, 3] = kon[14], kon[15]
+    y = np.empty(4)
+    y[0], y[1], y[2], y[3] = inp[6] - rx, inp[7] - ry, inp[8] - rx, inp[9] - ry
+    H = np.zeros((4, 4))
+    H[0, 0] = H[1, 2] = H[2, 0] = H[3, 2] = 1.0
+    nis = ekf_update(xp, Pp, y, H, R, tx_out, tP_out)
+    if nis != nis:
+        return 2
+    # escape force (Eq 90, estimate._escape_force_xy) and the target's acceleration (Eq 40)
+    ttx, tty = tx_out[0], tx_out[2]
+    d2 = ttx * ttx + tty * tty
+    if d2 == 0.0:
+        Fx = Fy = math.nan
+    else:
+        Fx, Fy = ttx / d2, tty / d2
+        for n in range(bx_out.shape[0]):
+            px, py = ttx - bx_out[n, 0], tty - bx_out[n, 2]
+            d2 = px * px + py * py
+            if d2 == 0.0:
+                Fx = Fy = math.nan
+                break
+            Fx += px / d2
+            Fy += py / d2
+    ovx, ovy = inp[10], inp[11]
+    k_t, c_t, m_t = kon[16], kon[17], kon[18]
+    atx = (k_t * Fx - c_t * (tx_out[1] + ovx)) / m_t
+    aty = (k_t * Fy - c_t * (tx_out[3] + ovy)) / m_t
+    ax, ay = group_law(bx_out, tx_out, atx, aty, inp[13], kon[19:35])
+    hold = False
+    if inp[14] > 0.0 and prox.shape[0] > 0:  # the safety layer, when on and something is near
+        sx, sy, shold, hit = safety(prox, inp[12], ovx, ovy, bx_out, tx_out, True, ax, ay, kon[35:45])
+        if not (math.isfinite(sx) and math.isfinite(sy)):
+            return 3
+        if hit:
+            ax, ay, hold = sx, sy, shold
+    out[0], out[1], out[2], out[3], out[4], out[5] = ax, ay, 1.0 if hold else 0.0, Fx, Fy, nis
+    return 0

@@ -17,6 +17,9 @@ from agent.params import Scenario
 from agent.protocol import Actuate, Estimate, Radio, Sense
 
 
+_NO_PROXIMITY = np.zeros((0, 2))
+
+
 class Brain:
     def __init__(self, sc: Scenario, robot: int):
         self.sc = sc
@@ -36,6 +39,8 @@ class Brain:
         # the compiled safety layer's constants (kernels.safety); None: the reference only
         self._safety_k = (control.safety_constants(sc.control, sc.robot, sc.target.radius_m)
                           if kernels.available() else None)
+        # the usual tick in one compiled call (kernels.brain_tick, see _tick); None: off
+        self._tick_k = kernels.brain_constants(sc) if kernels.available() else None
 
     def _safety(self, sense: Sense, own_vel, rel_team, x_it, q_dd_d):
         """control.safety_acceleration, compiled when the kernels run (kernels.safety, the
@@ -94,45 +99,53 @@ class Brain:
         if have_z:  # Eqs 74, 77 (target_z)
             z = _target_z_list(sense.camera[0], sense.camera[1], sense.tracer[0], sense.tracer[1])
 
-        # target: predict to t_k (Eqs 94-96); its update with camera + tracer of t_k is
-        # handed to the bank, which runs it together with its own (independent filters)
-        target_update = None
-        if self.target.x is not None:
-            self.target.predict(self.F_hat, vel_prev, acc_prev)
-            if have_z:
-                target_update = (self.target, z)
+        # the usual tick (target known and measured, one packet from every teammate, in
+        # order, none new): estimation and group law in one compiled call (_tick)
+        ticked = None
+        if (self._tick_k is not None and have_z and self.target.x is not None and self.bank.compiled
+                and self.target.compiled and self._safety_k is not None and sense.receptions
+                and sense.receptions.senders() == self.bank.ids):
+            ticked = self._tick(sense, t_prev, vel_prev, acc_prev, own_vel, z)
+        if ticked is not None:
+            x_it, rel_pos, F_hat, q_dd_d, hold = ticked
+        else:
+            # target: predict to t_k (Eqs 94-96); its update with camera + tracer of t_k is
+            # handed to the bank, which runs it together with its own (independent filters)
+            target_update = None
+            if self.target.x is not None:
+                self.target.predict(self.F_hat, vel_prev, acc_prev)
+                if have_z:
+                    target_update = (self.target, z)
 
-        # teammates: update with tick k-1 receptions, predict to t_k (Eqs 69-71)
-        self.bank._step(t_prev, sense.receptions, vel_prev, acc_prev, target_update)
+            # teammates: update with tick k-1 receptions, predict to t_k (Eqs 69-71)
+            self.bank._step(t_prev, sense.receptions, vel_prev, acc_prev, target_update)
 
-        if self.target.x is None:
-            if not have_z:
-                return self._idle(sense)
-            self.target.initialize(z, own_vel)
-        x_it = self.target.x.tolist()
-        bank_x = self.bank.x.tolist()
-        rel_team = [row[:4] for row in bank_x]  # = self.bank.relative()
+            if self.target.x is None:
+                if not have_z:
+                    return self._idle(sense)
+                self.target.initialize(z, own_vel)
+            x_it = self.target.x.tolist()
+            bank_x = self.bank.x.tolist()
+            rel_team = [row[:4] for row in bank_x]  # = self.bank.relative()
+            rel_pos = tuple([(r[0], r[2]) for r in bank_x])
 
-        # escape force and target acceleration (Eq 90, Eq 40 with estimates)
-        F_hat = _escape_force_xy(x_it[0], x_it[2], rel_team, iy=2)
-        self.F_hat = np.array(F_hat)
-        vt = (x_it[1] + own_vel[0], x_it[3] + own_vel[1])
-        a_t = (
-            (tp.k_t * F_hat[0] - tp.c_t * vt[0]) / tp.m_t,
-            (tp.k_t * F_hat[1] - tp.c_t * vt[1]) / tp.m_t,
-        )
+            # escape force and target acceleration (Eq 90, Eq 40 with estimates)
+            F_hat = _escape_force_xy(x_it[0], x_it[2], rel_team, iy=2)
+            self.F_hat = np.array(F_hat)
+            vt = (x_it[1] + own_vel[0], x_it[3] + own_vel[1])
+            a_t = (
+                (tp.k_t * F_hat[0] - tp.c_t * vt[0]) / tp.m_t,
+                (tp.k_t * F_hat[1] - tp.c_t * vt[1]) / tp.m_t,
+            )
 
-        # group law (Eqs 100-103) and torques (Eqs 25-35)
-        n_group = len(self.bank.ids) + 1 + self.bank.recently_lost(t_prev, c.group_memory_s)
-        R_R = self._R_R.get(n_group)
-        if R_R is None:  # c.R_R_for depends on the group size only (params are frozen)
-            R_R = self._R_R[n_group] = c.R_R_for(sc.run.mode, n_group)
-        q_dd_d = control.desired_acceleration(rel_team, x_it, a_t, R_R, c)
-        hold = False
-        if c.safety and sense.proximity:  # the safety layer (ours): nothing near, no effect
-            safe = self._safety(sense, own_vel, rel_team, x_it, q_dd_d)
-            if safe is not None:
-                q_dd_d, hold = (safe[0], safe[1]), safe[2]
+            # group law (Eqs 100-103)
+            q_dd_d = control.desired_acceleration(rel_team, x_it, a_t, self._group_R_R(t_prev), c)
+            hold = False
+            if c.safety and sense.proximity:  # the safety layer (ours): nothing near, no effect
+                safe = self._safety(sense, own_vel, rel_team, x_it, q_dd_d)
+                if safe is not None:
+                    q_dd_d, hold = (safe[0], safe[1]), safe[2]
+        # torques (Eqs 25-35)
         if c.desired_velocity == "integrated":
             base = own_vel if self.q_d_d is None else self.q_d_d
         else:
@@ -149,15 +162,59 @@ class Brain:
             u1, u2 = 0.0, 0.0
         self.last_info = info
         self.prev = sense
-        return self._messages(sense, (u1, u2), x_it, bank_x, F_hat)
+        return self._messages(sense, (u1, u2), x_it, rel_pos, F_hat)
+
+    def _group_R_R(self, t_prev: float) -> float:
+        """R_R for the group as this robot sees it: itself, the filters it holds and the
+        teammates lost within group_memory_s."""
+        c = self.sc.control
+        n_group = len(self.bank.ids) + 1 + self.bank.recently_lost(t_prev, c.group_memory_s)
+        R_R = self._R_R.get(n_group)
+        if R_R is None:  # c.R_R_for depends on the group size only (params are frozen)
+            R_R = self._R_R[n_group] = c.R_R_for(self.sc.run.mode, n_group)
+        return R_R
+
+    def _tick(self, sense: Sense, t_prev: float, vel_prev, acc_prev, own_vel, z):
+        """The usual tick's target predict, bank step, target update, escape force, group law
+        and safety layer in one compiled call (kernels.brain_tick; the same equations as the
+        separate steps of `step`, held to them by tests/test_kernels.py): issue 15, each
+        separate step's Python and numba dispatch cost ~3x its hot time when the caches are
+        cold, as in a run of 30-odd processes. (x_it, rel_pos, F_hat, q_dd_d, hold) as
+        lists and floats, or None (nothing changed) when the kernel declines: then the
+        separate steps run."""
+        bank, target, c = self.bank, self.target, self.sc.control
+        M = len(bank.ids)
+        on = c.safety and bool(sense.proximity)
+        prox = np.array(sense.proximity, dtype=float) if on else _NO_PROXIMITY
+        f = self.F_hat.tolist()
+        inp = np.array((acc_prev[0], acc_prev[1], vel_prev[0], vel_prev[1], f[0], f[1], z[0], z[1], z[2], z[3],
+                        own_vel[0], own_vel[1], sense.theta, self._group_R_R(t_prev), 1.0 if on else 0.0),
+                       dtype=float)
+        bx, bP, tau = np.empty((M, 8)), np.empty((M, 8, 8)), np.empty((M, 2))
+        tx, tP, out = np.empty(4), np.empty((4, 4)), np.empty(6)
+        status = kernels.brain_tick(
+            np.ascontiguousarray(bank.x), np.ascontiguousarray(bank.P),
+            np.ascontiguousarray(sense.receptions.array, dtype=np.float64), np.ascontiguousarray(target.x),
+            np.ascontiguousarray(target.P), prox, inp, self._tick_k, bank.Q, target.phi, target.B, target.Q,
+            bx, bP, tau, tx, tP, out)
+        if status != 0:
+            return None
+        bank.x, bank.P, bank.tau = bx, bP, tau
+        bank.last_heard[:] = t_prev
+        o = out.tolist()
+        target.x, target.P, target.nis = tx, tP, o[5]
+        F_hat = (o[3], o[4])
+        self.F_hat = np.array(F_hat)
+        return tx.tolist(), tuple(map(tuple, bx[:, 0:3:2].tolist())), F_hat, (o[0], o[1]), o[2] > 0.0
 
     def _idle(self, sense: Sense):
         self.prev = sense
         return self._messages(sense, (0.0, 0.0))
 
-    def _messages(self, sense: Sense, u: tuple[float, float], x_it=None, bank_x=None, F_hat=None):
-        """Actuate, Radio, Estimate for tick k; x_it, bank_x, F_hat: self.target.x,
-        self.bank.x and self.F_hat as lists if the caller has them."""
+    def _messages(self, sense: Sense, u: tuple[float, float], x_it=None, rel_pos=None, F_hat=None):
+        """Actuate, Radio, Estimate for tick k; x_it, rel_pos, F_hat: self.target.x as a
+        list, the teammates' (x_ij, y_ij) as a tuple of pairs, self.F_hat as a list, if the
+        caller has them."""
         # model.actuator_step (Eqs 37-39) for the two channels, on floats
         rp, dt = self.sc.robot, self.dt
         tp, up = sense.tau_prev, sense.u_prev
@@ -170,15 +227,15 @@ class Brain:
         act = Actuate(robot=self.robot, k=sense.k, u=(u1, u2), radio=(sense.theta, sense.v, sense.phi, tau[0], tau[1]))
         if x_it is None:
             x_it = self.target.x.tolist() if self.target.x is not None else [math.nan] * 4
-        if bank_x is None:
-            bank_x = self.bank.x.tolist()
+        if rel_pos is None:
+            rel_pos = tuple(map(tuple, self.bank.x[:, 0:3:2].tolist()))
         if F_hat is None:
             F_hat = self.F_hat.tolist()
         est = Estimate(
             robot=self.robot,
             k=sense.k,
             teammates=tuple(self.bank.ids),
-            rel_pos=tuple([(r[0], r[2]) for r in bank_x]),
+            rel_pos=rel_pos,
             target=tuple(x_it),
             force=(F_hat[0], F_hat[1]),
         )

@@ -425,17 +425,29 @@ class _Pack:
         per_slot = [(name, each(base), each(varying)) for name, base, varying in parts]
         size = sum(M * bases[0].size for _, bases, _ in per_slot)
         self.buf = np.empty(size)
-        self.views: dict[str, np.ndarray] = {}
+        self._layout = []  # (name, offset, size, shape) of each view into buf
         offset, index = 0, [[] for _ in range(M)]
         for name, bases, varyings in per_slot:
             n = bases[0].size
-            view = self.buf[offset : offset + M * n].reshape(lead + bases[0].shape)
-            view[:] = np.array(bases).reshape(view.shape)
-            self.views[name] = view
+            self._layout.append((name, offset, M * n, lead + bases[0].shape))
             for m, varying in enumerate(varyings):
                 index[m] += [offset + m * n + i for i in (range(n) if varying is None else varying)]
             offset += M * n
+        self._views()
+        for (name, bases, _), (_, _, _, shape) in zip(per_slot, self._layout):
+            self.views[name][:] = np.array(bases).reshape(shape)
         self.index = np.array([i for slot in index for i in slot], dtype=np.intp)
+
+    def _views(self) -> None:
+        self.views: dict[str, np.ndarray] = {
+            name: self.buf[offset : offset + size].reshape(shape) for name, offset, size, shape in self._layout}
+
+    def __getstate__(self):  # a copy's views must look into the copy's buffer (copy.deepcopy, pickle)
+        return {"buf": self.buf, "index": self.index, "_layout": self._layout}
+
+    def __setstate__(self, state) -> None:
+        self.__dict__.update(state)
+        self._views()
 
     def fill(self, values) -> dict[str, np.ndarray]:
         self.buf.put(self.index, values)
@@ -444,6 +456,11 @@ class _Pack:
 
 class TeammateBank:
     """All of robot i's teammate filters, batched: x (M, 8), P (M, 8, 8)."""
+
+    def __getstate__(self):
+        # a copy (copy.deepcopy, pickle) rebuilds the reference path's buffers, whose views
+        # into one another a copy would not keep
+        return {**self.__dict__, "_fused": None}
 
     def __init__(self, robot: RobotParams, sensors: SensorParams, est: EstimatorParams, dt: float):
         self.r, self.s, self.e, self.dt = robot, sensors, est, dt

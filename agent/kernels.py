@@ -37,7 +37,7 @@ import os
 
 ENV_JIT = "HUNT_JIT"
 # the compiled functions, by their names in agent._kernels_jit and in _state
-KERNELS = ("bank_update_predict_raw", "ekf_update", "safety", "receptions_check")
+KERNELS = ("bank_update_predict_raw", "ekf_update", "safety", "receptions_check", "brain_tick")
 _OFF = ("0", "false", "no", "off")
 
 _state: dict = {}  # KERNELS once built; "ok"; "reason" why not
@@ -125,6 +125,47 @@ def receptions_check(a, lim) -> int | None:
     return _call("receptions_check", None, a, lim)
 
 
+# brain_tick's inputs of a tick, `inp`: own acceleration and velocity over the last step,
+# the escape force of the last tick, the target measurement z (Eqs 74, 77), the own velocity
+# now, theta, R_R, and whether the safety layer runs (1.0) or not (0.0)
+IN_SIZE = 15
+# its constants, `kon` (brain_constants): dt; the bank's sensor (7) and robot (3) constants;
+# -c_t / m_t; sigma_psi_cam, sigma_R, the tracer's two variances; k_t, c_t, m_t; the group
+# law's 16 (GL_*: k_p, k_d, two-sided, a_s or -1, R_s, d_g or 0, k_sl, sin(cone), R_sl
+# range, R_t, delta, a, k_p^t far, near, k_d^t far, near); the safety layer's 10
+K_SIZE = 45
+
+
+def brain_constants(sc) -> np.ndarray:
+    """brain_tick's `kon` for a Scenario (see K_SIZE)."""
+    import numpy as np
+
+    from agent import control, model
+
+    r, s, tp, c = sc.robot, sc.sensors, sc.target, sc.control
+    gl = [c.kp, c.kd, 1.0 if c.robot_spring == "two_sided" else 0.0,
+          -1.0 if c.spring_accel_max is None else c.spring_accel_max, c.spring_bound_radius,
+          0.0 if c.spring_guard_m is None else c.spring_guard_m, c.ring_slide,
+          math.sin(math.radians(c.ring_slide_cone_deg)), c.ring_slide_range_m, c.R_t, c.delta, c.a,
+          c.kp_t_far, c.kp_t_near, c.kd_t_far, c.kd_t_near]
+    kon = np.array([sc.run.dt_s, s.p0, s.alpha, s.sigma_psi, s.sigma_p, s.sigma_theta, s.sigma_v, s.sigma_phi,
+                    *model._constants(r), -tp.c_t / tp.m_t, s.sigma_psi_cam, s.sigma_R,
+                    s.sigma_tracer_x**2, s.sigma_tracer_y**2, tp.k_t, tp.c_t, tp.m_t, *gl,
+                    *control.safety_constants(c, r, tp.radius_m)], dtype=float)
+    assert kon.shape == (K_SIZE,), kon.shape
+    return kon
+
+
+def brain_tick(bx, bP, raw, tx, tP, prox, inp, kon, Q, tphi, tB, tQ, bx_out, bP_out, tau_out, tx_out, tP_out,
+               out) -> int:
+    """Brain.step's estimation and group law on the usual tick in one compiled call
+    (agent._kernels_jit.brain_tick): 0 when it ran; 1, 2, 3 (outputs undefined) when the bank,
+    the target update or the safety layer declined, and -1 when the kernels are off: the
+    caller then runs the separate steps."""
+    return _call("brain_tick", -1, bx, bP, raw, tx, tP, prox, inp, kon, Q, tphi, tB, tQ, bx_out, bP_out, tau_out,
+                 tx_out, tP_out, out)
+
+
 def warm() -> float:
     """Compile (or load from numba's cache) every kernel now, so that no tick pays for it:
     the first compile takes seconds, far past a lockstep deadline. Returns the seconds it
@@ -145,6 +186,10 @@ def warm() -> float:
     ekf_update(np.zeros(4), np.eye(4), np.zeros(4), H, np.eye(4), np.empty(4), np.empty((4, 4)))
     safety(np.array([[1.0, 0.0]]), 0.0, 0.0, 0.0, x, np.zeros(4), True, 0.0, 0.0, np.ones(10))
     receptions_check(np.zeros((1, 8)), np.ones(8))
+    brain_tick(x, P, np.array([[1.0, -40.0, 0.1, 0.0, 0.5, 0.0, 0.0, 0.0]]), np.array([3.0, 0.0, 4.0, 0.0]),
+               np.eye(4), np.ones((1, 2)), np.zeros(IN_SIZE), np.ones(K_SIZE), np.zeros((8, 8)), np.eye(4),
+               np.zeros((4, 2)), np.zeros((4, 4)), np.empty((1, 8)), np.empty((1, 8, 8)), np.empty((1, 2)),
+               np.empty(4), np.empty((4, 4)), np.empty(6))
     return time.perf_counter() - t0 if _state["ok"] else 0.0
 
 

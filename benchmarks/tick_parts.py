@@ -58,7 +58,8 @@ def main(argv=None) -> int:
         (E.TeammateBank, "_step", "bank step"), (kernels, "bank_update_predict_raw", "bank kernel"),
         (B, "_escape_force_xy", "escape force"), (control, "desired_acceleration", "group law"),
         (Brain, "_safety", "safety"), (control, "_torques_a", "torques"), (Brain, "_messages", "messages"),
-        (P, "_receptions", "decode: receptions block"),
+        (P, "_receptions", "decode: receptions block"), (kernels, "brain_tick", "tick kernel"),
+        (Brain, "_tick", "tick (fused, its Python too)"),
     ]:
         _timed(acc, obj, name, label)
     world = World(sc)

@@ -56,6 +56,9 @@ def random_bank(rng, M: int, compiled: bool) -> TeammateBank:
 
 def assert_close(a, b, tol):
     a, b = np.asarray(a), np.asarray(b)
+    assert a.shape == b.shape
+    if not b.size:
+        return
     scale = max(1.0, float(np.max(np.abs(b))))
     assert float(np.max(np.abs(a - b))) <= tol * scale
 
@@ -307,3 +310,150 @@ def test_a_kernel_numba_cannot_compile_turns_the_kernels_off_and_the_bank_still_
     np.testing.assert_array_equal(jit.P, ref.P)
     assert not kernels.available() and "failed to compile" in kernels.why_not()
     assert kernels.warm() == 0.0
+
+
+def _spy_brain_tick(monkeypatch) -> list:
+    """Wrap kernels.brain_tick: the list gets (status, M, hold, proximity returns) per call."""
+    calls = []
+    real = kernels.brain_tick
+
+    def spy(bx, bP, raw, tx, tP, prox, inp, *rest):
+        status = real(bx, bP, raw, tx, tP, prox, inp, *rest)
+        calls.append((status, len(bx), rest[-1][2] if status == 0 else 0.0, len(prox)))
+        return status
+
+    monkeypatch.setattr(kernels, "brain_tick", spy)
+    return calls
+
+
+@pytest.mark.parametrize("scenario, robots, duration", [("hunt", 8, 25.0), ("cover", 6, 20.0), ("hunt", 32, 4.0)])
+def test_the_fused_tick_equals_the_separate_steps(scenario, robots, duration, monkeypatch):
+    """Brain.step on the usual tick runs the target predict, the bank, the target update,
+    the escape force, the group law and the safety layer as one kernel (kernels.brain_tick).
+    At every robot-tick of a run, a copy of the brain with the fused call off steps the same
+    Sense: commands, estimates and every filter's state agree to STEP_TOL, and the runs go
+    on from the fused brains. The fused call must carry nearly every tick, with the safety
+    layer acting on some."""
+    import copy
+
+    from tools.scenario_files import load_scenario
+    from world.core import World
+
+    sc = load_scenario(scenario, robots=robots, duration=duration)
+    world = World(sc)
+    brains = {}
+    for i in range(robots):
+        world.add_robot(i)
+        brains[i] = Brain(sc, i)
+    calls = _spy_brain_tick(monkeypatch)
+    ticks = 0
+    for _ in range(sc.run.steps):
+        commands, radios = {}, []
+        for i, sense in sorted(world.sense().items()):
+            ref = copy.deepcopy(brains[i])
+            ref._tick_k = None  # the separate steps
+            act, _, est = brains[i].step(sense)
+            act_r, _, est_r = ref.step(sense)
+            ticks += 1
+            b, r = brains[i], ref
+            assert_close(act.u, act_r.u, STEP_TOL)
+            assert_close(act.radio, act_r.radio, STEP_TOL)  # proprioception and the new torques
+            assert est.teammates == est_r.teammates
+            for got, want in ((est.target, est_r.target), (est.force, est_r.force), (est.rel_pos, est_r.rel_pos)):
+                got, want = np.asarray(got, dtype=float), np.asarray(want, dtype=float)
+                assert got.shape == want.shape
+                np.testing.assert_array_equal(np.isnan(got), np.isnan(want))  # no target yet: NaN
+                if got.size and not np.isnan(want).all():
+                    assert_close(np.nan_to_num(got), np.nan_to_num(want), STEP_TOL)
+            assert_close(b.bank.x, r.bank.x, STEP_TOL)
+            assert_close(b.bank.P, r.bank.P, STEP_TOL)
+            np.testing.assert_array_equal(b.bank.tau, r.bank.tau)
+            np.testing.assert_array_equal(b.bank.last_heard, r.bank.last_heard)
+            if r.target.x is not None:
+                assert_close(b.target.x, r.target.x, STEP_TOL)
+                assert_close(b.target.P, r.target.P, STEP_TOL)
+                assert b.target.nis == pytest.approx(r.target.nis, rel=1e-9, abs=STEP_TOL, nan_ok=True)
+            assert b._turn_side == r._turn_side
+            commands[i] = act.u
+            radio = act.broadcast()
+            if radio is not None:
+                radios.append(radio)
+        world.radio(radios)
+        world.step(commands)
+    ran = [c for c in calls if c[0] == 0]
+    near = sum(1 for c in ran if c[3] > 0)
+    holds = sum(1 for c in ran if c[2] > 0.0)
+    print(f"\n[fused tick] {scenario} {robots}: {len(ran)} of {ticks} robot-ticks fused, "
+          f"{near} with returns near, {holds} holds; declined: {len(calls) - len(ran)}")
+    assert len(ran) >= 0.85 * ticks
+    assert all(c[1] == robots - 1 for c in ran)
+    assert near > 0.5 * len(ran)  # the safety layer runs inside the fused call
+    if robots == 32:
+        assert holds > 50  # and holds bodies apart there
+
+
+def _brains_after(sc, ticks: int, bank_compiled: bool = True, target_compiled: bool = True):
+    """World and brains of `sc` after `ticks` in-process ticks, and the next senses; with a
+    path off, the brains run its reference (and no fused tick) from the start."""
+    from world.core import World
+
+    world = World(sc)
+    brains = {i: Brain(sc, i) for i in range(sc.run.robots)}
+    for i, b in brains.items():
+        world.add_robot(i)
+        b.bank.compiled, b.target.compiled = bank_compiled, target_compiled
+        if not (bank_compiled and target_compiled):
+            b._tick_k = None
+    for _ in range(ticks):
+        commands, radios = {}, []
+        for i, sense in sorted(world.sense().items()):
+            act, _, _ = brains[i].step(sense)
+            commands[i] = act.u
+            radios.append(act.broadcast())
+        world.radio([r for r in radios if r is not None])
+        world.step(commands)
+    return brains, world.sense()
+
+
+@pytest.mark.parametrize("poison, status", [("teammate at range 0", 1), ("target covariance not PD", 2)])
+def test_a_tick_the_fused_kernel_declines_runs_the_separate_steps(poison, status, monkeypatch):
+    """When the fused kernel declines (the bank's or the target's innovation covariance
+    cannot be factored), nothing it computed is kept and the separate steps run: the same
+    outcome as a brain without the fused call (the separate kernels decline too, and the
+    numpy reference paths run, exactly as before the fused call existed)."""
+    import copy
+
+    sc = Scenario(run=RunParams(duration_s=5.0, robots=4, seed=2))
+    brains, senses = _brains_after(sc, 40)
+    calls = _spy_brain_tick(monkeypatch)
+    b = brains[0]
+    if status == 1:
+        b.bank.x[1, 0] = b.bank.x[1, 2] = 0.0
+    else:
+        b.target.P = -np.eye(4)
+    ref = copy.deepcopy(b)
+    ref._tick_k = None
+    got = outcome(lambda: b.step(senses[0]), lambda: (b.bank.x, b.bank.P, b.target.x, b.target.P))
+    want = outcome(lambda: ref.step(senses[0]), lambda: (ref.bank.x, ref.bank.P, ref.target.x, ref.target.P))
+    assert [c[0] for c in calls] == [status]
+    assert_same_outcome(got, want)
+
+
+@pytest.mark.parametrize("bank_compiled", [False, True])
+def test_a_copied_brain_steps_as_the_original_on_the_reference_paths(bank_compiled):
+    """copy.deepcopy of a Brain (the tests above compare against copies) keeps the numpy
+    reference paths' buffers working: their views into one flat buffer must look into the
+    copy's own (a plain copy kept views of stale arrays: the copy's target update used the
+    residual of the tick before the copy)."""
+    import copy
+
+    sc = Scenario(run=RunParams(duration_s=5.0, robots=4, seed=2))
+    brains, senses = _brains_after(sc, 40, bank_compiled=bank_compiled, target_compiled=False)
+    b = brains[0]
+    twin = copy.deepcopy(b)
+    act, _, est = b.step(senses[0])
+    act_t, _, est_t = twin.step(senses[0])
+    assert act == act_t and est == est_t
+    for got, want in ((twin.bank.x, b.bank.x), (twin.bank.P, b.bank.P), (twin.target.x, b.target.x),
+                      (twin.target.P, b.target.P)):
+        np.testing.assert_array_equal(got, want)
