@@ -57,6 +57,14 @@ def _matmul(A, B, out):  # pragma: no cover - compiled
             out[i, j] = t
 
 
+# the nonzero columns of each row (ascending, -1 after the last) of bank_update_predict's
+# A = I - K H (H nonzero in columns 0, 2, 4, 6, 7) and of F = I + df/dX dt (Eqs 61, 66, 67)
+_A_COLS = np.array([[0, 2, 4, 6, 7, -1], [0, 1, 2, 4, 6, 7], [0, 2, 4, 6, 7, -1], [0, 2, 3, 4, 6, 7],
+                    [0, 2, 4, 6, 7, -1], [0, 2, 4, 5, 6, 7], [0, 2, 4, 6, 7, -1], [0, 2, 4, 6, 7, -1]])
+_F_COLS = np.array([[0, 1, -1, -1], [1, 4, 6, 7], [2, 3, -1, -1], [3, 4, 6, 7], [4, 5, -1, -1], [5, 6, 7, -1],
+                    [6, 7, -1, -1], [7, -1, -1, -1]])
+
+
 @_jit
 def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out):  # pragma: no cover
     """Update every filter m with z[m] and predict it to the next tick with tau[m].
@@ -73,11 +81,10 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
     m_, d, k1 = robot[0], robot[1], robot[2]
     two_pi = 2.0 * math.pi
     M = x.shape[0]
-    H = np.zeros((5, 8))
-    H[2, 4] = H[3, 6] = H[4, 7] = 1.0
     R = np.zeros((5, 5))
     R[2, 2], R[3, 3], R[4, 4] = r_th, r_v, r_ph
     PHt = np.empty((8, 5))
+    KR = np.empty((8, 5))
     S = np.empty((5, 5))
     Si = np.empty((5, 5))
     K = np.empty((8, 5))
@@ -106,7 +113,6 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
         R[0, 0] = q11 * q11 + q12 * q12 + w1 * w1
         R[0, 1] = R[1, 0] = q11 * q21 + q12 * q22 + w1 * w2
         R[1, 1] = q21 * q21 + q22 * q22 + w2 * w2
-        H[0, 0], H[0, 2], H[1, 0], H[1, 2] = h00, h02, h02, h12
         # residual, body angle wrapped to (-pi, pi] (estimate._wrap_scalar)
         y[0] = z[n, 0] - zx
         y[1] = z[n, 1] - zy
@@ -114,19 +120,22 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
         y[2] = math.pi if w == -math.pi else w
         y[3] = z[n, 3] - x[n, 6]
         y[4] = z[n, 4] - x[n, 7]
-        # S = H P H' + R, K = P H' S^-1
+        # S = H P H' + R, K = P H' S^-1; H's zeros skipped (rows 0-1: columns 0 and 2;
+        # rows 2-4: ones at 4, 6, 7), which leaves every sum as the dense loop's: a skipped
+        # term is an exact 0 (finite P)
         for i in range(8):
-            for j in range(5):
-                t = 0.0
-                for k in range(8):
-                    t += P[n, i, k] * H[j, k]
-                PHt[i, j] = t
-        for i in range(5):
-            for j in range(5):
-                t = R[i, j]
-                for k in range(8):
-                    t += H[i, k] * PHt[k, j]
-                S[i, j] = t
+            pi0, pi2 = P[n, i, 0], P[n, i, 2]
+            PHt[i, 0] = pi0 * h00 + pi2 * h02
+            PHt[i, 1] = pi0 * h02 + pi2 * h12
+            PHt[i, 2] = P[n, i, 4]
+            PHt[i, 3] = P[n, i, 6]
+            PHt[i, 4] = P[n, i, 7]
+        for j in range(5):
+            S[0, j] = R[0, j] + h00 * PHt[0, j] + h02 * PHt[2, j]
+            S[1, j] = R[1, j] + h02 * PHt[0, j] + h12 * PHt[2, j]
+            S[2, j] = R[2, j] + PHt[4, j]
+            S[3, j] = R[3, j] + PHt[6, j]
+            S[4, j] = R[4, j] + PHt[7, j]
         for i in range(5):  # symmetric by construction; make it exactly so
             for j in range(i + 1, 5):
                 S[i, j] = S[j, i] = 0.5 * (S[i, j] + S[j, i])
@@ -138,25 +147,42 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
             for k in range(5):
                 t += K[i, k] * y[k]
             xp[i] = t
-        # Joseph form: Pu = A P A' + K R K', A = I - K H
+        # Joseph form: Pu = A P A' + K R K', A = I - K H (A is I but for columns 0, 2, 4,
+        # 6, 7: _A_COLS; K R once per filter, R's zeros skipped)
         for i in range(8):
             for j in range(8):
-                t = 1.0 if i == j else 0.0
-                for k in range(5):
-                    t -= K[i, k] * H[k, j]
-                A[i, j] = t
-        _matmul(A, P[n], T)
+                A[i, j] = 1.0 if i == j else 0.0
+            k0, k1_ = K[i, 0], K[i, 1]
+            A[i, 0] = (1.0 if i == 0 else 0.0) - k0 * h00 - k1_ * h02
+            A[i, 2] = (1.0 if i == 2 else 0.0) - k0 * h02 - k1_ * h12
+            A[i, 4] = (1.0 if i == 4 else 0.0) - K[i, 2]
+            A[i, 6] = (1.0 if i == 6 else 0.0) - K[i, 3]
+            A[i, 7] = (1.0 if i == 7 else 0.0) - K[i, 4]
+            KR[i, 0] = K[i, 0] * R[0, 0] + K[i, 1] * R[1, 0]
+            KR[i, 1] = K[i, 0] * R[0, 1] + K[i, 1] * R[1, 1]
+            KR[i, 2] = K[i, 2] * R[2, 2]
+            KR[i, 3] = K[i, 3] * R[3, 3]
+            KR[i, 4] = K[i, 4] * R[4, 4]
+        for i in range(8):
+            for j in range(8):
+                t = 0.0
+                for c in range(_A_COLS.shape[1]):
+                    k = _A_COLS[i, c]
+                    if k < 0:
+                        break
+                    t += A[i, k] * P[n, k, j]
+                T[i, j] = t
         for i in range(8):
             for j in range(i, 8):
                 t = 0.0
-                for k in range(8):
+                for c in range(_A_COLS.shape[1]):
+                    k = _A_COLS[j, c]
+                    if k < 0:
+                        break
                     t += T[i, k] * A[j, k]
                 u = 0.0
                 for a in range(5):
-                    kr = 0.0
-                    for b in range(5):
-                        kr += K[i, b] * R[b, a]
-                    u += kr * K[j, a]
+                    u += KR[i, a] * K[j, a]
                 Pu[i, j] = Pu[j, i] = t + u
         # F = I + df/dX dt and f at the posterior (Eqs 17, 61, 66, 67; model._rates_a,
         # model._jacobian_a with the coefficients of model._coefficients_cs)
@@ -205,12 +231,23 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
         x_out[n, 5] = xp[5] + dt * th_dd
         x_out[n, 6] = xp[6] + dt * v_dot
         x_out[n, 7] = xp[7] + dt * tau1
-        # P' = F Pu F' + Q
-        _matmul(F, Pu, T)
+        # P' = F Pu F' + Q, F's zeros skipped (_F_COLS)
+        for i in range(8):
+            for j in range(8):
+                t = 0.0
+                for c in range(_F_COLS.shape[1]):
+                    k = _F_COLS[i, c]
+                    if k < 0:
+                        break
+                    t += F[i, k] * Pu[k, j]
+                T[i, j] = t
         for i in range(8):
             for j in range(i, 8):
                 t = Q[i, j]
-                for k in range(8):
+                for c in range(_F_COLS.shape[1]):
+                    k = _F_COLS[j, c]
+                    if k < 0:
+                        break
                     t += T[i, k] * F[j, k]
                 P_out[n, i, j] = t
                 P_out[n, j, i] = t

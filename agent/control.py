@@ -63,6 +63,10 @@ def desired_acceleration(
     k_sl k_p (R_sl - R_ij) (1 - sin(angle) / sin(cone)), inside the spring bound. The
     springs alone are radial between two robots stacked on one ray, so the outer one would
     stay outside the ring for good; the inner one holds its place.
+
+    agent._kernels_jit.group_law is this function compiled (the same operations in the same
+    order), which Brain.step runs on the usual tick: a change here must be made there too
+    (tests/test_kernels.py::test_the_fused_tick_equals_the_separate_steps fails otherwise).
     """
     ax = 0.0
     ay = 0.0

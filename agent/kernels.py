@@ -3,7 +3,12 @@ prediction of every filter on the usual tick (every teammate heard once, none ne
 safety layer (`safety`, control.safety_acceleration on arrays), and the target filter's
 update (`ekf_update`, the same Joseph form on 4 states and 4 outputs: ~2 us against ~11 us
 for the numpy products of estimate._ekf_update_inv on one small filter, where numpy's
-per-call overhead is the cost; it was the largest part of Brain.step at 4 robots).
+per-call overhead is the cost; it was the largest part of Brain.step at 4 robots), the
+check of a Sense's receptions block (`receptions_check`, in the processes that load the
+kernels), and `brain_tick`: the usual tick's target predict, bank step, target update,
+escape force, group law and safety layer in one call, since with cold caches (a run of
+30-odd processes on 2 cores) each separate step's Python and dispatch cost ~3x its hot time
+(issue 15; docs/ARCHITECTURE.md "The usual tick in one call").
 
 Why compiled: a robot runs one 8-state EKF per teammate every tick. In Python, even with
 per-filter terms on floats and the matrix products batched in numpy (TeammateBank's
@@ -19,7 +24,8 @@ x' = x+ + f(x+, tau_j) dt, P' = F P+ F' + Q with F = I + df/dX dt. Only the roun
 together to 1e-10, and both to filterpy.
 
 The kernel spells out the formulas of model._coefficients_cs, model._rates_a,
-model._jacobian_a and estimate._teammate_terms instead of compiling and calling them: numba
+model._jacobian_a, estimate._teammate_terms and control.desired_acceleration (group_law)
+instead of compiling and calling them: numba
 can compile them, but its on-disk cache only notices changes to the file of the function it
 caches, so an edit of agent/model.py would leave a stale kernel. The copies are held to the
 originals by the step-by-step equality tests (any drift fails them at 1e-11).
