@@ -562,9 +562,9 @@ class TeammateBank:
                     self.P[rows] = Ps
                     self.tau[rows] = np.array(upd_tau)
                 self.last_heard[rows] = t_prev
-            for rec in new:
-                x0, P0 = self._init_filter(rec, own_vel_prev)
-                self._insert(rec.sender, x0, P0, (rec.tau1, rec.tau2), t_prev)
+            if new:
+                self._insert_many([(rec.sender, *self._init_filter(rec, own_vel_prev), (rec.tau1, rec.tau2))
+                                   for rec in new], t_prev)
         if target_update is not None:
             target_update[0].update(target_update[1])
         self._drop_stale(t_prev)
@@ -697,6 +697,27 @@ class TeammateBank:
                 h00, h02, h02, h12, r00, r01, r01, r11,
             )  # fmt: skip
         return values
+
+    def _insert_many(self, new: list, t: float) -> None:
+        """_insert of every (j, x0, P0, tau) in `new`, in order, heard at t: the filters of a
+        tick's newcomers placed by id in one go (a run's first tick brings N - 1 of them, and
+        one np.insert of each array per filter was ~5 ms a robot at 48 robots, every robot
+        late for the first second of a realtime run; issue 15). The same arrays as one
+        _insert after the other; a sender twice among them takes that path."""
+        ids = [j for j, *_ in new]
+        if len(new) == 1 or len(set(ids)) < len(ids):
+            for j, x0, P0, tau in new:
+                self._insert(j, x0, P0, tau, t)
+            return
+        for j in ids:
+            self.lost.pop(j, None)
+        all_ids = self.ids + ids
+        order = np.argsort(np.array(all_ids, dtype=np.int64), kind="stable")
+        self.ids = [all_ids[n] for n in order.tolist()]
+        self.x = np.concatenate([self.x, np.array([x0 for _, x0, _, _ in new], dtype=float)])[order]
+        self.P = np.concatenate([self.P, np.array([P0 for _, _, P0, _ in new], dtype=float)])[order]
+        self.tau = np.concatenate([self.tau, np.array([tau for *_, tau in new], dtype=float)])[order]
+        self.last_heard = np.concatenate([self.last_heard, np.full(len(new), t)])[order]
 
     def _insert(self, j, x0, P0, tau, t):
         self.lost.pop(j, None)

@@ -483,3 +483,30 @@ def test_escape_force_estimate_with_exact_positions_equals_eq41():
                 others = np.delete(robots, i, axis=0)
                 F_hat = escape_force_estimate(target - robots[i], others - robots[i])
                 np.testing.assert_allclose(F_hat, F, rtol=FORCE_TOL, atol=FORCE_TOL * np.max(np.abs(F)))
+
+
+@pytest.mark.parametrize("dupe", [False, True])
+def test_a_ticks_newcomers_are_inserted_in_one_go_as_one_after_the_other(dupe):
+    """TeammateBank._insert_many (a run's first tick brings N - 1 newcomers at once) leaves
+    exactly the arrays that one _insert after the other leaves: filters by id, the lost
+    teammates' records cleared; a sender twice among them takes the one-by-one path."""
+    rng = np.random.default_rng(21)
+    banks = []
+    new_ids = [9, 2, 30, 5, 17] + ([5] if dupe else [])
+    new = [(j, rng.normal(size=8), np.diag(rng.uniform(0.1, 1.0, 8)), (float(j), -float(j))) for j in new_ids]
+    for batched in (False, True):
+        bank = TeammateBank(RobotParams(), SensorParams(), EstimatorParams(), 0.05)
+        for j in (3, 12, 25):
+            bank._insert(j, np.full(8, float(j)), np.eye(8) * j, (0.0, 1.0), 0.5)
+        bank.lost = {17: 0.2, 40: 0.1}
+        if batched:
+            bank._insert_many(new, 1.0)
+        else:
+            for j, x0, P0, tau in new:
+                bank._insert(j, x0, P0, tau, 1.0)
+        banks.append(bank)
+    one, many = banks
+    assert many.ids == one.ids and many.ids == sorted(many.ids)
+    for name in ("x", "P", "tau", "last_heard"):
+        np.testing.assert_array_equal(getattr(many, name), getattr(one, name))
+    assert many.lost == one.lost == {40: 0.1}
