@@ -526,6 +526,30 @@ def test_realtime_clock_smoke(procs, run_name):
     no_traceback(up)
 
 
+def test_a_realtime_world_behind_its_own_schedule_moves_it_instead_of_counting_robots_late():
+    """world.node.realtime_deadline: a tick sent on schedule ends at origin + (k + 1) period;
+    one the world itself sent more than OVERRUN_FRACTION of a period late (its start-up, a
+    stall) ends a whole period after it left, and later ticks keep the period from there."""
+    from world.node import OVERRUN_FRACTION, realtime_deadline
+
+    period, origin = 0.05, 100.0
+    assert OVERRUN_FRACTION == 0.5
+    # on schedule (the world's own work takes 7 ms of each period): nothing moves
+    until, o, moved = realtime_deadline(origin, 3, period, origin + 3 * period + 0.007)
+    assert (until, o, moved) == (pytest.approx(origin + 4 * period), origin, False)
+    # exactly half a period left: still the schedule's
+    until, o, moved = realtime_deadline(origin, 3, period, origin + 4 * period - 0.025)
+    assert not moved and o == origin
+    # sent 180 ms late (the world's first ticks at 48 robots): a whole period from now on
+    sent = origin + 3 * period + 0.180
+    until, o, moved = realtime_deadline(origin, 3, period, sent)
+    assert moved and until == pytest.approx(sent + period)
+    assert o == pytest.approx(origin + 0.180)
+    # the next tick, sent 7 ms after that one closed, is on the moved schedule
+    until2, o2, moved2 = realtime_deadline(o, 4, period, until + 0.007)
+    assert (until2, o2, moved2) == (pytest.approx(until + period), o, False)
+
+
 # ------------------------------------------------- membership events: lockstep == in-process
 
 

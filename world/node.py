@@ -8,7 +8,10 @@ It owns the clock, membership and truth:
   * lockstep clock: publish sense_k, wait for actuate_k (command and radio broadcast) of every live robot or
     the wall-clock deadline; a robot that misses `max_misses` deadlines in a row is dropped;
   * realtime clock: tick every dt / rate wall seconds; a command that is not there when the
-    tick ends is held (zero-order hold) and counted late;
+    tick ends is held (zero-order hold) and counted late. A tick the world itself sends more
+    than half a period behind its schedule (its own start-up, a stall of its process) moves
+    the schedule instead (`realtime_deadline`): that tick still gets a whole period, and the
+    world counts an overrun, not the robots late;
   * truth of every tick on hunt/<run>/world/truth (recorder and launcher only);
   * every PROGRESS_S wall seconds, the counts so far (a Stats: late commands, ticks, wall
     time; latencies NaN) on hunt/<run>/world/progress, for live views; the final Stats
@@ -41,6 +44,23 @@ EXIT_NO_ROBOTS = 3
 EXIT_NO_ROUTER = 4
 EXIT_STOPPED = 130
 PROGRESS_S = 0.5  # s wall between two progress messages (Stats so far) on world/progress
+OVERRUN_FRACTION = 0.5  # realtime: a tick sent later than this part of a period behind schedule moves it
+
+
+def realtime_deadline(origin: float, k: int, period: float, sent_at: float) -> tuple[float, float, bool]:
+    """Realtime clock: (until, origin, overrun) for tick k, whose senses left at sent_at; the
+    schedule puts tick k's end at origin + (k + 1) period. When the world itself sent the
+    tick more than OVERRUN_FRACTION of a period behind that schedule, the robots could not
+    have answered in time: the schedule moves (a new origin) so that the tick ends a whole
+    period after it was sent, and later ticks keep the period from there. (Before, every
+    robot was counted late until the world had caught up: at 48 robots the world's first ~15
+    ticks, ~1.5 % of a 30 s run.) The run then takes that much longer than real time, which
+    its wall time and the overrun count report."""
+    until = origin + (k + 1) * period
+    if until - sent_at >= (1.0 - OVERRUN_FRACTION) * period:
+        return until, origin, False
+    origin = sent_at + period - (k + 1) * period
+    return sent_at + period, origin, True
 
 
 _LOG_SINK: list = []  # (session, run) once the session is open: log lines also go to zenoh
@@ -161,6 +181,8 @@ class WorldNode:
         self._pending_gone: dict[int, tuple[float, int]] = {}  # realtime: rid -> (when, gen)
         self._session = None
         self.late = 0  # robot-ticks whose command was not there when the tick closed
+        self.overruns = 0  # realtime: ticks the world itself sent too late, which moved its schedule
+        self.overrun_s = 0.0  # s wall the schedule moved by in all
         self.stale = 0  # actuate messages that arrived after their tick closed
         self.misses: dict[int, int] = {}
         self.events: list[tuple[float, int, str]] = []
@@ -488,7 +510,13 @@ class WorldNode:
                 if self.clock == "lockstep":
                     until = sent_at + self.deadline_s
                 else:
-                    until = t0_wall + (k + 1) * period
+                    if k == 0:  # the schedule starts when tick 0 leaves
+                        origin = sent_at
+                    before = origin
+                    until, origin, overrun = realtime_deadline(origin, k, period, sent_at)
+                    if overrun:
+                        self.overruns += 1
+                        self.overrun_s += origin - before
                 commands, radios = self._collect(until, self.clock == "lockstep")
                 missing = [rid for rid in live if rid not in commands]
                 for rid in commands:
@@ -541,6 +569,9 @@ class WorldNode:
                 f"rejected commands {w.rejected_commands}, robot tokens kept through router outages "
                 f"{self.tokens_kept}, "
                 f"latency p50 {p50:.2f} ms p99 {p99:.2f} ms"
+                + (f", world overruns {self.overruns} (its schedule moved {self.overrun_s:.2f} s in all: the "
+                   f"world itself fell behind; those ticks still gave the robots a whole period)"
+                   if self.overruns else "")
             )
             time.sleep(0.2)  # let the last truth and clock messages leave
             return EXIT_OK
