@@ -508,6 +508,39 @@ class TeammateBank:
         )
         return x, P
 
+    def _init_filters(self, recs: list, own_vel_prev) -> tuple[np.ndarray, np.ndarray]:
+        """_init_filter of every reception in recs at once: (x (n, 8), P (n, 8, 8)), the same
+        floats (math's exp, cos, sin and hypot per packet as there, the coefficients by numpy
+        on arrays as model.coefficients computes them; tests/test_estimate.py). A run's first
+        tick starts N - 1 filters in every robot: one at a time that was ~25 us each."""
+        s, r = self.s, self.r
+        k1 = r.inertia / (r.d * r.m)
+        n = len(recs)
+        rss = [rec.rss for rec in recs]
+        psi = [rec.psi for rec in recs]
+        theta = np.array([rec.theta for rec in recs], dtype=float)
+        v = np.array([rec.v for rec in recs], dtype=float)
+        phi = np.array([rec.phi for rec in recs], dtype=float)
+        R = [math.exp((q - s.p0) / s.alpha) for q in rss]
+        a1, a2, a3, *_ = model.coefficients(theta, phi, r.d, k1)
+        ovx, ovy = float(own_vel_prev[0]), float(own_vel_prev[1])
+        x = np.empty((n, 8))
+        x[:, 0] = [Rm * math.cos(p) for Rm, p in zip(R, psi)]
+        x[:, 1] = v * a1 - ovx
+        x[:, 2] = [Rm * math.sin(p) for Rm, p in zip(R, psi)]
+        x[:, 3] = v * a2 - ovy
+        x[:, 4] = theta
+        x[:, 5] = v * a3
+        x[:, 6] = v
+        x[:, 7] = phi
+        sv = self.e.initial_velocity_sigma
+        pos2 = [math.hypot(Rm * s.sigma_p / s.alpha, Rm * s.sigma_psi) ** 2 for Rm in R]
+        P = np.zeros((n, 8, 8))
+        P[:, 0, 0] = P[:, 2, 2] = pos2
+        P[:, 1, 1] = P[:, 3, 3] = P[:, 5, 5] = sv**2
+        P[:, 4, 4], P[:, 6, 6], P[:, 7, 7] = s.sigma_theta**2, s.sigma_v**2, s.sigma_phi**2
+        return x, P
+
     def step(self, t_prev: float, receptions: list[Reception], own_vel_prev, own_acc_prev) -> None:
         """Update with the receptions of t_{k-1}, then predict every filter to t_k.
 
@@ -563,8 +596,9 @@ class TeammateBank:
                     self.tau[rows] = np.array(upd_tau)
                 self.last_heard[rows] = t_prev
             if new:
-                self._insert_many([(rec.sender, *self._init_filter(rec, own_vel_prev), (rec.tau1, rec.tau2))
-                                   for rec in new], t_prev)
+                xs, Ps = self._init_filters(new, own_vel_prev)
+                self._insert_many([(rec.sender, x0, P0, (rec.tau1, rec.tau2)) for rec, x0, P0 in zip(new, xs, Ps)],
+                                  t_prev)
         if target_update is not None:
             target_update[0].update(target_update[1])
         self._drop_stale(t_prev)

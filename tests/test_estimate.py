@@ -20,6 +20,7 @@ from agent import kernels, model
 from agent.brain import Brain
 from agent.estimate import (
     TARGET_H,
+    Reception,
     TargetFilter,
     TeammateBank,
     ekf_predict,
@@ -510,3 +511,19 @@ def test_a_ticks_newcomers_are_inserted_in_one_go_as_one_after_the_other(dupe):
     for name in ("x", "P", "tau", "last_heard"):
         np.testing.assert_array_equal(getattr(many, name), getattr(one, name))
     assert many.lost == one.lost == {40: 0.1}
+
+
+def test_newcomers_filters_started_at_once_equal_one_at_a_time():
+    """TeammateBank._init_filters (a tick's newcomers at once) gives exactly the x and P of
+    _init_filter packet by packet (Eq 43 inverted for the range, the payload for the rest)."""
+    rng = np.random.default_rng(22)
+    bank = TeammateBank(RobotParams(), SensorParams(), EstimatorParams(), 0.05)
+    recs = [Reception(j, float(rng.uniform(-80, -30)), float(rng.uniform(-np.pi, np.pi)),
+                      float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-1, 2)), float(rng.uniform(-0.6, 0.6)),
+                      float(rng.normal()), float(rng.normal())) for j in range(1, 40)]
+    own = (0.3, -0.2)
+    xs, Ps = bank._init_filters(recs, own)
+    for rec, x, P in zip(recs, xs, Ps):
+        x1, P1 = bank._init_filter(rec, own)
+        np.testing.assert_array_equal(x, x1)
+        np.testing.assert_array_equal(P, P1)
