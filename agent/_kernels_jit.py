@@ -66,6 +66,79 @@ _F_COLS = np.array([[0, 1, -1, -1], [1, 4, 6, 7], [2, 3, -1, -1], [3, 4, 6, 7], 
 
 
 @_jit
+def _predict_filter(xp, Pu, tau1, tau2, ax, ay, m_, d, k1, dt, Q, F, T, x_out, P_out, n):  # pragma: no cover
+    """One teammate filter's prediction from (xp, Pu) to the next tick with the sender's
+    torques (tau1, tau2), into x_out[n], P_out[n]; F, T: (8, 8) scratch. The prediction of
+    bank_update_predict (at the posterior) and of bank_predict."""
+    # F = I + df/dX dt and f at the posterior (Eqs 17, 61, 66, 67; model._rates_a,
+    # model._jacobian_a with the coefficients of model._coefficients_cs)
+    theta, v, phi = xp[4], xp[6], xp[7]
+    ct, st, cp, sp = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
+    a1 = cp * ct - st * sp * 0.5
+    a2 = st * cp + ct * sp * 0.5
+    a3 = sp / (2.0 * d)
+    a4 = sp * ct + st * cp * 0.5
+    a5 = st * sp - ct * cp * 0.5
+    a6 = a1 * a1 + a2 * a2 + k1 * d * a3 * a3
+    a7 = k1 * cp * 0.5 * a3 - a5 * a2 - a4 * a1
+    vv, tv, r7, t2 = v * v, tau1 * v, a7 / a6, tau2 / (m_ * a6)
+    v_dot = (tau2 / m_ - tv * a7) / a6
+    x_dd = -vv * a2 * a3 - tv * (a1 * r7 + a4) + t2 * a1
+    y_dd = vv * a1 * a3 - tv * (a2 * r7 + a5) + t2 * a2
+    th_dd = tv * (cp / (2.0 * d) - a3 * r7) + t2 * a3
+    a3_p = cp / (2.0 * d)
+    a6_p = -2.0 * (a1 * a4 + a2 * a5) + 2.0 * k1 * d * a3 * a3_p
+    a7_p = k1 / 2.0 * (-sp * a3 + cp * a3_p) - (a2 * a2 - a5 * a5) - (a1 * a1 - a4 * a4)
+    inv6 = 1.0 / a6
+    vdj = (tau2 / m_ - tv * a7) * inv6
+    vd_v = -tau1 * a7 * inv6
+    vd_p = -(tv * a7_p + vdj * a6_p) * inv6
+    for i in range(8):
+        for j in range(8):
+            F[i, j] = 1.0 if i == j else 0.0
+    F[0, 1] = F[2, 3] = F[4, 5] = dt
+    F[1, 4] = (-vdj * a2 + tv * a5 - vv * a3 * a1) * dt
+    F[1, 6] = (vd_v * a1 - tau1 * a4 - 2.0 * v * a3 * a2) * dt
+    F[1, 7] = (vd_p * a1 - vdj * a4 - tv * a1 - vv * (a3_p * a2 - a3 * a5)) * dt
+    F[3, 4] = (vdj * a1 - tv * a4 - vv * a3 * a2) * dt
+    F[3, 6] = (vd_v * a2 - tau1 * a5 + 2.0 * v * a3 * a1) * dt
+    F[3, 7] = (vd_p * a2 - vdj * a5 - tv * a2 + vv * (a3_p * a1 - a3 * a4)) * dt
+    F[5, 6] = (vd_v * a3 + tau1 * a3_p) * dt
+    F[5, 7] = (vd_p * a3 + vdj * a3_p - tv * sp / (2.0 * d)) * dt
+    F[6, 6] = 1.0 + vd_v * dt
+    F[6, 7] = vd_p * dt
+    # x' = x+ + f dt (Eq 19), f = relative_fx (Eq 66: own acceleration subtracted)
+    x_out[n, 0] = xp[0] + dt * xp[1]
+    x_out[n, 1] = xp[1] + dt * (x_dd - ax)
+    x_out[n, 2] = xp[2] + dt * xp[3]
+    x_out[n, 3] = xp[3] + dt * (y_dd - ay)
+    x_out[n, 4] = xp[4] + dt * xp[5]
+    x_out[n, 5] = xp[5] + dt * th_dd
+    x_out[n, 6] = xp[6] + dt * v_dot
+    x_out[n, 7] = xp[7] + dt * tau1
+    # P' = F Pu F' + Q, F's zeros skipped (_F_COLS)
+    for i in range(8):
+        for j in range(8):
+            t = 0.0
+            for c in range(_F_COLS.shape[1]):
+                k = _F_COLS[i, c]
+                if k < 0:
+                    break
+                t += F[i, k] * Pu[k, j]
+            T[i, j] = t
+    for i in range(8):
+        for j in range(i, 8):
+            t = Q[i, j]
+            for c in range(_F_COLS.shape[1]):
+                k = _F_COLS[j, c]
+                if k < 0:
+                    break
+                t += T[i, k] * F[j, k]
+            P_out[n, i, j] = t
+            P_out[n, j, i] = t
+
+
+@_jit
 def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out):  # pragma: no cover
     """Update every filter m with z[m] and predict it to the next tick with tau[m].
 
@@ -184,74 +257,21 @@ def bank_update_predict(x, P, z, tau, ax, ay, sensor, robot, dt, Q, x_out, P_out
                 for a in range(5):
                     u += KR[i, a] * K[j, a]
                 Pu[i, j] = Pu[j, i] = t + u
-        # F = I + df/dX dt and f at the posterior (Eqs 17, 61, 66, 67; model._rates_a,
-        # model._jacobian_a with the coefficients of model._coefficients_cs)
-        theta, v, phi = xp[4], xp[6], xp[7]
-        tau1, tau2 = tau[n, 0], tau[n, 1]
-        ct, st, cp, sp = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
-        a1 = cp * ct - st * sp * 0.5
-        a2 = st * cp + ct * sp * 0.5
-        a3 = sp / (2.0 * d)
-        a4 = sp * ct + st * cp * 0.5
-        a5 = st * sp - ct * cp * 0.5
-        a6 = a1 * a1 + a2 * a2 + k1 * d * a3 * a3
-        a7 = k1 * cp * 0.5 * a3 - a5 * a2 - a4 * a1
-        vv, tv, r7, t2 = v * v, tau1 * v, a7 / a6, tau2 / (m_ * a6)
-        v_dot = (tau2 / m_ - tv * a7) / a6
-        x_dd = -vv * a2 * a3 - tv * (a1 * r7 + a4) + t2 * a1
-        y_dd = vv * a1 * a3 - tv * (a2 * r7 + a5) + t2 * a2
-        th_dd = tv * (cp / (2.0 * d) - a3 * r7) + t2 * a3
-        a3_p = cp / (2.0 * d)
-        a6_p = -2.0 * (a1 * a4 + a2 * a5) + 2.0 * k1 * d * a3 * a3_p
-        a7_p = k1 / 2.0 * (-sp * a3 + cp * a3_p) - (a2 * a2 - a5 * a5) - (a1 * a1 - a4 * a4)
-        inv6 = 1.0 / a6
-        vdj = (tau2 / m_ - tv * a7) * inv6
-        vd_v = -tau1 * a7 * inv6
-        vd_p = -(tv * a7_p + vdj * a6_p) * inv6
-        for i in range(8):
-            for j in range(8):
-                F[i, j] = 1.0 if i == j else 0.0
-        F[0, 1] = F[2, 3] = F[4, 5] = dt
-        F[1, 4] = (-vdj * a2 + tv * a5 - vv * a3 * a1) * dt
-        F[1, 6] = (vd_v * a1 - tau1 * a4 - 2.0 * v * a3 * a2) * dt
-        F[1, 7] = (vd_p * a1 - vdj * a4 - tv * a1 - vv * (a3_p * a2 - a3 * a5)) * dt
-        F[3, 4] = (vdj * a1 - tv * a4 - vv * a3 * a2) * dt
-        F[3, 6] = (vd_v * a2 - tau1 * a5 + 2.0 * v * a3 * a1) * dt
-        F[3, 7] = (vd_p * a2 - vdj * a5 - tv * a2 + vv * (a3_p * a1 - a3 * a4)) * dt
-        F[5, 6] = (vd_v * a3 + tau1 * a3_p) * dt
-        F[5, 7] = (vd_p * a3 + vdj * a3_p - tv * sp / (2.0 * d)) * dt
-        F[6, 6] = 1.0 + vd_v * dt
-        F[6, 7] = vd_p * dt
-        # x' = x+ + f dt (Eq 19), f = relative_fx (Eq 66: own acceleration subtracted)
-        x_out[n, 0] = xp[0] + dt * xp[1]
-        x_out[n, 1] = xp[1] + dt * (x_dd - ax)
-        x_out[n, 2] = xp[2] + dt * xp[3]
-        x_out[n, 3] = xp[3] + dt * (y_dd - ay)
-        x_out[n, 4] = xp[4] + dt * xp[5]
-        x_out[n, 5] = xp[5] + dt * th_dd
-        x_out[n, 6] = xp[6] + dt * v_dot
-        x_out[n, 7] = xp[7] + dt * tau1
-        # P' = F Pu F' + Q, F's zeros skipped (_F_COLS)
-        for i in range(8):
-            for j in range(8):
-                t = 0.0
-                for c in range(_F_COLS.shape[1]):
-                    k = _F_COLS[i, c]
-                    if k < 0:
-                        break
-                    t += F[i, k] * Pu[k, j]
-                T[i, j] = t
-        for i in range(8):
-            for j in range(i, 8):
-                t = Q[i, j]
-                for c in range(_F_COLS.shape[1]):
-                    k = _F_COLS[j, c]
-                    if k < 0:
-                        break
-                    t += T[i, k] * F[j, k]
-                P_out[n, i, j] = t
-                P_out[n, j, i] = t
+        _predict_filter(xp, Pu, tau[n, 0], tau[n, 1], ax, ay, m_, d, k1, dt, Q, F, T, x_out, P_out, n)
     return True
+
+
+@_jit
+def bank_predict(x, P, tau, ax, ay, robot, dt, Q, x_out, P_out):  # pragma: no cover - compiled
+    """The prediction alone of every filter (a tick that updates none, or after the
+    updates of a tick with newcomers): x_out, P_out from x (M, 8), P (M, 8, 8) with the
+    senders' torques tau (M, 2), as TeammateBank._step's numpy path (relative_fx and F of
+    Eqs 61, 66, 67, ekf_predict)."""
+    m_, d, k1 = robot[0], robot[1], robot[2]
+    F = np.empty((8, 8))
+    T = np.empty((8, 8))
+    for n in range(x.shape[0]):
+        _predict_filter(x[n], P[n], tau[n, 0], tau[n, 1], ax, ay, m_, d, k1, dt, Q, F, T, x_out, P_out, n)
 
 
 @_jit

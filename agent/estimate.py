@@ -603,6 +603,14 @@ class TeammateBank:
             target_update[0].update(target_update[1])
         self._drop_stale(t_prev)
         if self.ids:
+            if self.compiled:  # the same prediction compiled (kernels.bank_predict)
+                M = len(self.ids)
+                x_out, P_out = np.empty((M, 8)), np.empty((M, 8, 8))
+                if kernels.bank_predict(np.ascontiguousarray(self.x), np.ascontiguousarray(self.P),
+                                        np.ascontiguousarray(self.tau, dtype=np.float64), float(own_acc_prev[0]),
+                                        float(own_acc_prev[1]), self._k_robot, float(self.dt), self.Q, x_out, P_out):
+                    self.x, self.P = x_out, P_out
+                    return
             # relative_fx and F = I + model.jacobian(x, tau) dt (Eqs 61, 66, 67) per filter
             x, tau = self.x.tolist(), self.tau.tolist()
             values = _relative_fx_and_F_values(x, tau, own_acc_prev, self.r, self.dt)

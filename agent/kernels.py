@@ -43,7 +43,7 @@ import os
 
 ENV_JIT = "HUNT_JIT"
 # the compiled functions, by their names in agent._kernels_jit and in _state
-KERNELS = ("bank_update_predict_raw", "ekf_update", "safety", "receptions_check", "brain_tick")
+KERNELS = ("bank_update_predict_raw", "bank_predict", "ekf_update", "safety", "receptions_check", "brain_tick")
 _OFF = ("0", "false", "no", "off")
 
 _state: dict = {}  # KERNELS once built; "ok"; "reason" why not
@@ -109,6 +109,13 @@ def bank_update_predict_raw(x, P, raw, ax, ay, sensor, robot, dt, Q, x_out, P_ou
     cannot factor, or kernels that are off; a kernel numba fails to compile turns them off
     for the process, see why_not)."""
     return _call("bank_update_predict_raw", False, x, P, raw, ax, ay, sensor, robot, dt, Q, x_out, P_out, tau_out)
+
+
+def bank_predict(x, P, tau, ax, ay, robot, dt, Q, x_out, P_out) -> bool:
+    """The compiled prediction alone of every teammate filter (agent._kernels_jit.bank_predict;
+    the ticks that are not the usual one, e.g. a run's first, which starts N - 1 filters):
+    writes x_out, P_out; False when the kernels are off (the caller runs numpy)."""
+    return _call("bank_predict", False, x, P, tau, ax, ay, robot, dt, Q, x_out, P_out) is not False
 
 
 def ekf_update(x, P, y, H, R, x_out, P_out) -> float:
@@ -188,6 +195,8 @@ def warm() -> float:
     bank_update_predict_raw(x, P, np.array([[1.0, 0.5, 0.1, 0.0, 0.5, 0.0, 0.0, 0.0]]), 0.0, 0.0,
                             np.array([-40.0, -20.0, 0.1, 1.0, 0.1, 0.1, 0.1]), np.array([1.0, 0.5, 0.1]), 0.05,
                             np.zeros((8, 8)), np.empty((1, 8)), np.empty((1, 8, 8)), np.empty((1, 2)))
+    bank_predict(x, P, np.zeros((1, 2)), 0.0, 0.0, np.array([1.0, 0.5, 0.1]), 0.05, np.zeros((8, 8)),
+                 np.empty((1, 8)), np.empty((1, 8, 8)))
     H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
     ekf_update(np.zeros(4), np.eye(4), np.zeros(4), H, np.eye(4), np.empty(4), np.empty((4, 4)))
     safety(np.array([[1.0, 0.0]]), 0.0, 0.0, 0.0, x, np.zeros(4), True, 0.0, 0.0, np.ones(10))

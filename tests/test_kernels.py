@@ -138,6 +138,23 @@ def test_the_usual_tick_from_the_receptions_equals_the_kernel_on_z_bit_for_bit(M
         np.testing.assert_array_equal(a.tau, tau)
 
 
+@pytest.mark.parametrize("M", [1, 7, 47])
+def test_the_prediction_alone_compiled_equals_the_reference_path(M):
+    """A tick that updates no filter (here: no packet; also the prediction after a tick with
+    newcomers) predicts every filter with kernels.bank_predict, the numpy path's equations."""
+    rng = np.random.default_rng(200 + M)
+    for _ in range(20):
+        ref, jit = random_bank(rng, M, False), random_bank(np.random.default_rng(0), M, True)
+        jit.x, jit.P, jit.tau = ref.x.copy(), ref.P.copy(), rng.normal(0, 1, (M, 2))
+        ref.tau = jit.tau.copy()
+        acc = (float(rng.normal(0, 0.2)), float(rng.normal(0, 0.2)))
+        ref._step(0.01, [], (0.0, 0.0), acc, None)
+        jit._step(0.01, [], (0.0, 0.0), acc, None)
+        assert_close(jit.x, ref.x, STEP_TOL)
+        assert_close(jit.P, ref.P, STEP_TOL)
+        np.testing.assert_array_equal(jit.P, jit.P.swapaxes(1, 2))
+
+
 def test_a_usual_tick_the_kernel_declines_runs_the_reference_path():
     """A teammate estimated at range 0: the raw kernel declines and the tick runs the numpy
     reference, exactly as a bank without kernels."""
