@@ -743,9 +743,9 @@ class TeammateBank:
     def _insert_many(self, new: list, t: float) -> None:
         """_insert of every (j, x0, P0, tau) in `new`, in order, heard at t: the filters of a
         tick's newcomers placed by id in one go (a run's first tick brings N - 1 of them, and
-        one np.insert of each array per filter was ~5 ms a robot at 48 robots, every robot
-        late for the first second of a realtime run; issue 15). The same arrays as one
-        _insert after the other; a sender twice among them takes that path."""
+        one np.insert of each array per filter made that tick ~5 ms a robot at 48 robots,
+        more than a realtime period for all of them on 2 cores; issue 15). The same arrays as
+        one _insert after the other; a sender twice among them takes that path."""
         ids = [j for j, *_ in new]
         if len(new) == 1 or len(set(ids)) < len(ids):
             for j, x0, P0, tau in new:

@@ -53,8 +53,8 @@ def realtime_deadline(origin: float, k: int, period: float, sent_at: float) -> t
     tick more than OVERRUN_FRACTION of a period behind that schedule, the robots could not
     have answered in time: the schedule moves (a new origin) so that the tick ends a whole
     period after it was sent, and later ticks keep the period from there. (Before, every
-    robot was counted late until the world had caught up: at 48 robots the world's first ~15
-    ticks, ~1.5 % of a 30 s run.) The run then takes that much longer than real time, which
+    robot was counted late until the world had caught up: at 48 robots the world's first
+    15-31 ticks, 3-5 % of the commands of a 30 s run.) The run then takes that much longer than real time, which
     its wall time and the overrun count report."""
     until = origin + (k + 1) * period
     if until - sent_at >= (1.0 - OVERRUN_FRACTION) * period:
