@@ -178,7 +178,7 @@ class Brain:
         """The usual tick's target predict, bank step, target update, escape force, group law
         and safety layer in one compiled call (kernels.brain_tick; the same equations as the
         separate steps of `step`, held to them by tests/test_kernels.py): issue 15, each
-        separate step's Python and numba dispatch cost ~3x its hot time when the caches are
+        separate step's Python and numba dispatch cost 2-4 times its hot time when the caches are
         cold, as in a run of 30-odd processes. (x_it, rel_pos, F_hat, q_dd_d, hold) as
         lists and floats, or None (nothing changed) when the kernel declines: then the
         separate steps run."""

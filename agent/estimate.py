@@ -512,7 +512,8 @@ class TeammateBank:
         """_init_filter of every reception in recs at once: (x (n, 8), P (n, 8, 8)), the same
         floats (math's exp, cos, sin and hypot per packet as there, the coefficients by numpy
         on arrays as model.coefficients computes them; tests/test_estimate.py). A run's first
-        tick starts N - 1 filters in every robot: one at a time that was ~25 us each."""
+        tick starts N - 1 filters in every robot: one at a time, that was ~0.6 ms of that
+        tick at 48 robots."""
         s, r = self.s, self.r
         k1 = r.inertia / (r.d * r.m)
         n = len(recs)

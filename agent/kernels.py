@@ -7,7 +7,7 @@ per-call overhead is the cost; it was the largest part of Brain.step at 4 robots
 check of a Sense's receptions block (`receptions_check`, in the processes that load the
 kernels), and `brain_tick`: the usual tick's target predict, bank step, target update,
 escape force, group law and safety layer in one call, since with cold caches (a run of
-30-odd processes on 2 cores) each separate step's Python and dispatch cost ~3x its hot time
+30-odd processes on 2 cores) each separate step's Python and dispatch cost 2-4 times its hot time
 (issue 15; docs/ARCHITECTURE.md "The usual tick in one call").
 
 Why compiled: a robot runs one 8-state EKF per teammate every tick. In Python, even with
