@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import os
 import queue
+from collections import deque
 import signal
 import sys
 import threading
@@ -39,6 +40,58 @@ EXIT_REFUSED = 4
 _CLOCK, _WORLD_GONE, _WORLD_BACK = "clock", "world_gone", "world_back"
 WORLD_GRACE_S = 1.0  # s after the world's token vanished: still no router -> an outage, wait;
 # the router there and the token not back -> the world left the run
+
+
+STALE_WINDOW = 200  # realtime: senses the period and the clock offset are taken over (10 s at 20 Hz)
+STALE_MARGIN = 0.25  # realtime: a command is stale once its sense is this part of a period past one period old
+
+
+class StaleCommands:
+    """Realtime: whether the world has closed a tick by the time its command would leave, so
+    that a robot which fell behind (a stall, the CPU taken) does not send commands the world
+    can only discard. The world closes tick k one period after it sent it (earlier when it is
+    behind its own schedule; world.node.realtime_deadline) and files nothing for it later.
+
+    From the world's stamps (its wall clock when it encoded each sense) and this process's
+    clock, without assuming the two agree (several hosts): over the last `window` senses the
+    period is the stamps' slope per tick, and the offset between the clocks is the least
+    (receipt - stamp), i.e. the offset plus the least transit (kept over two blocks of half a
+    window each: O(1) a tick). A command is stale when its sense is older than
+    (1 + margin) periods beyond that least transit. Both err on the safe side: a world that
+    moved its schedule stretches the slope, and a robot behind for the whole window raises
+    the least transit, so a command is kept rather than dropped when in doubt. Until two
+    senses were seen nothing is stale."""
+
+    def __init__(self, window: int = STALE_WINDOW, margin: float = STALE_MARGIN):
+        if window < 2 or not margin >= 0:
+            raise ValueError(f"window must be >= 2 and margin >= 0 (got {window}, {margin})")
+        self.factor = 1.0 + margin
+        self._stamps: deque = deque(maxlen=window)  # (k, stamp_ns)
+        self._block = max(1, window // 2)
+        self._n = 0  # senses in the current block
+        self._cur = self._prev = None  # least receipt - stamp of the current and the last block
+
+    def seen(self, k: int, stamp_ns: int, receipt_ns: int) -> None:
+        """A sense of tick k, stamped stamp_ns by the world, arrived at receipt_ns (this clock)."""
+        self._stamps.append((k, stamp_ns))
+        d = receipt_ns - stamp_ns
+        if self._n >= self._block:
+            self._prev, self._cur, self._n = self._cur, d, 0
+        elif self._cur is None or d < self._cur:
+            self._cur = d
+        self._n += 1
+
+    def stale(self, stamp_ns: int, now_ns: int) -> bool:
+        """Whether a command answering the sense stamped stamp_ns, sent at now_ns (this clock),
+        reaches a tick the world has already closed."""
+        stamps = self._stamps
+        if len(stamps) < 2:
+            return False
+        (k0, s0), (k1, s1) = stamps[0], stamps[-1]
+        if k1 <= k0 or s1 <= s0:
+            return False
+        least = self._cur if self._prev is None or self._cur < self._prev else self._prev
+        return (now_ns - stamp_ns - least) * (k1 - k0) > (s1 - s0) * self.factor
 
 
 _LOG_SINK: list = []  # (session, run) once the session is open: log lines also go to zenoh
@@ -75,6 +128,7 @@ class AgentNode:
         self.brain = None
         self.brain_errors = 0  # sense messages the estimator/controller raised on (counted in rejected)
         self.publish_errors = 0  # ticks whose outputs zenoh refused to send (session trouble)
+        self.stale_skipped = 0  # realtime: commands not sent, their tick had closed (StaleCommands)
         self.seq = 0
         self.last_k = -1
         self.stop = threading.Event()
@@ -185,10 +239,15 @@ class AgentNode:
         pub_act = session.declare_publisher(P.key_robot(run, self.robot, "actuate"), congestion_control=block)
         pub_est = session.declare_publisher(P.key_robot(run, self.robot, "estimate"), congestion_control=block)
         my_key = P.key_robot(run, self.robot, "sense")
+        # realtime: a command whose tick closed while this robot was behind is not sent (the
+        # world would discard it; after a stall, a run of them in one batch made the router's
+        # no-burst rate bound cut the one fresh command behind them)
+        stale = StaleCommands() if reply.clock == "realtime" else None
 
         def step(data: bytes) -> None:  # runs on zenoh's thread, under self.lock
+            receipt = time.time_ns()
             try:
-                sense, _, _ = P.decode(data, P.Sense)
+                sense, _, stamp = P.decode(data, P.Sense)
             except P.ProtocolError:
                 self.rejected += 1
                 return
@@ -196,6 +255,8 @@ class AgentNode:
                 self.rejected += 1
                 return
             self.last_k = sense.k
+            if stale is not None:
+                stale.seen(sense.k, stamp, receipt)
             try:
                 act, _, est = self.brain.step(sense)  # act carries the radio's broadcast
             except (ArithmeticError, ValueError) as exc:  # decoded, yet poison for the filters
@@ -207,7 +268,10 @@ class AgentNode:
                 return
             now = time.time_ns()
             self.seq += 1
-            pub_act.put(P.encode(act, self.seq, now))
+            if stale is not None and stale.stale(stamp, now):
+                self.stale_skipped += 1  # the estimate still goes to the recorder
+            else:
+                pub_act.put(P.encode(act, self.seq, now))
             pub_est.put(P.encode(est, self.seq, now))
 
         self.step = step
@@ -279,13 +343,18 @@ class AgentNode:
             if self.lock.acquire(timeout=1.0):
                 self.lock.release()
             # final counts on hunt/<run>/robot/<id>/stats (tests and the recorder read them)
-            stats = P.Stats(self.rejected, 0, self.brain.nonfinite_commands, math.nan, math.nan, math.nan, self.last_k + 1)
+            # late: the commands this robot did not send because their tick had closed
+            stats = P.Stats(self.rejected, self.stale_skipped, self.brain.nonfinite_commands, math.nan, math.nan,
+                            math.nan, self.last_k + 1)
             session.put(P.key_robot(run, self.robot, "stats"), P.encode(stats, self.seq + 1, time.time_ns()))
             token.undeclare()
             for s in subs:
                 s.undeclare()
             if self.rejected:
                 log(self.robot, f"rejected {self.rejected} malformed or out-of-order messages")
+            if self.stale_skipped:
+                log(self.robot, f"did not send {self.stale_skipped} command(s) whose tick the world had already "
+                    "closed (realtime: this robot fell behind)")
             if self.publish_errors:
                 log(self.robot, f"{self.publish_errors} tick(s) whose outputs zenoh could not send")
         return status

@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -184,6 +185,59 @@ def test_world_killed_mid_run_everything_ends_and_the_recording_opens(tmp_path):
         truth = [m for m in recording.messages() if m.schema == "hunt.Truth"]
     print(f"[world killed] {len(truth)} truth messages in the recording")
     assert len(truth) > 10, "the recording holds the ticks before the kill"
+
+
+STALL_AT_S = 3.0  # simulated s (realtime at rate 1: wall s after the start)
+STALL_S = 1.0  # wall s the robot is stopped: 20 senses of 50 ms queue for it
+STALL_TICKS = round(STALL_S / 0.05)
+STALL_SLACK_TICKS = 4  # the senses of the last ~1.25 periods before SIGCONT are still answerable
+STALE_ARRIVALS_MAX = 5  # stale commands the world may still get (11-20 of them before, measured)
+OTHERS_SKIPPED_MAX = 2  # commands the robots that kept up may skip (their first ticks, compiled code cold)
+
+
+def test_a_realtime_robot_that_fell_behind_sends_no_command_the_world_must_discard(tmp_path):
+    """A realtime robot stopped for STALL_S finds STALL_TICKS senses queued when it resumes.
+    It answers each (its filters take every measurement) but sends only the commands whose
+    tick is still open: the world counts the stalled ticks late and gets (almost) no stale
+    arrivals. Before, it got one for every queued sense, all discarded, and their run in one
+    batch could make the router's no-burst rate bound cut the fresh command behind them."""
+    run = f"stall-{os.getpid()}"
+    with Procs(tmp_path / "procs") as procs:
+        ep = loopback_endpoint()
+        procs.router(ep)
+        session = client_session(ep)
+        try:
+            watch = ClockWatch()
+            sub = session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock)
+            world = procs.start("world", "world", "hunt", "--connect", ep, "--run", run, "--robots", "3",
+                                "--duration", "8", "--clock", "realtime")
+            agents = {i: procs.start(f"agent{i}", "agent", "--connect", ep, "--run", run, "--id", str(i))
+                      for i in range(3)}
+            watch.wait_until(lambda c: c.state == "running" and c.t_s >= STALL_AT_S, RUN_TIMEOUT_S,
+                             f"the clock to pass {STALL_AT_S} s")
+            agents[1].signal(signal.SIGSTOP)
+            time.sleep(STALL_S)
+            agents[1].signal(signal.SIGCONT)
+            assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
+            for i, p in agents.items():
+                assert p.wait(EXIT_TIMEOUT_S) == 0, f"agent {i}: {p.stderr()[-2000:]}"
+            sub.undeclare()
+        finally:
+            session.close()
+    no_traceback(world, *agents.values())
+    done = re.search(r"late (\d+) \(stale arrivals (\d+)\)", world.stderr())
+    assert done, world.stderr()[-2000:]
+    late, stale_arrivals = int(done.group(1)), int(done.group(2))
+    skipped = re.search(r"did not send (\d+) command\(s\) whose tick the world had already closed", agents[1].stderr())
+    print(f"\n[stall] robot 1 stopped {STALL_S:g} s ({STALL_TICKS} ticks): world late {late}, stale arrivals "
+          f"{stale_arrivals}; robot 1 did not send {skipped.group(1) if skipped else 0}")
+    assert skipped, agents[1].stderr()[-2000:]
+    assert STALL_TICKS - STALL_SLACK_TICKS <= int(skipped.group(1)) <= STALL_TICKS + STALL_SLACK_TICKS
+    assert stale_arrivals <= STALE_ARRIVALS_MAX, world.stderr()[-2000:]
+    assert late >= STALL_TICKS - STALL_SLACK_TICKS  # the stalled ticks are still counted late
+    for i in (0, 2):  # the others kept up and sent (almost) every command
+        other = re.search(r"did not send (\d+) command", agents[i].stderr())
+        assert other is None or int(other.group(1)) <= OTHERS_SKIPPED_MAX, agents[i].stderr()[-2000:]
 
 
 ROUTER_DOWN_AT_WALL_S = 4.0  # s after the first running clock

@@ -550,6 +550,57 @@ def test_a_realtime_world_behind_its_own_schedule_moves_it_instead_of_counting_r
     assert (until2, o2, moved2) == (pytest.approx(until + period), o, False)
 
 
+STALE_PERIOD_NS = 50_000_000  # 20 Hz
+STALE_SKEW_NS = -123_456_789_012  # the agent's clock behind the world's by ~2 min (another host)
+STALE_TRANSIT_NS = 400_000  # least world -> agent transit
+
+
+def test_a_realtime_robot_behind_its_world_knows_which_commands_come_too_late():
+    """agent.node.StaleCommands: the period from the world's stamps, the clock offset from
+    the least (receipt - stamp), whatever the two clocks read; a command is stale past
+    (1 + STALE_MARGIN) periods of age, never before two senses were seen, and a world that
+    moved its schedule or a robot behind for a whole window make it keep commands."""
+    from agent.node import STALE_MARGIN, StaleCommands
+
+    P_, sk, tr = STALE_PERIOD_NS, STALE_SKEW_NS, STALE_TRANSIT_NS
+    st = StaleCommands(window=40)  # the least transit is kept over the last 20-40 senses
+    stamp0 = 1_797_000_000_000_000_000
+    assert not st.stale(stamp0, stamp0 + sk + 10 * P_)  # nothing seen: nothing is stale
+    st.seen(0, stamp0, stamp0 + sk + tr)
+    assert not st.stale(stamp0, stamp0 + sk + 10 * P_)  # one sense: no period yet
+    for k in range(1, 20):  # on time, the transit varying between 0.4 and 2.4 ms
+        st.seen(k, stamp0 + k * P_, stamp0 + k * P_ + sk + tr + (k % 5) * 500_000)
+    stamp = stamp0 + 19 * P_
+    limit = (1 + STALE_MARGIN) * P_
+    assert not st.stale(stamp, stamp + sk + tr + 5_000_000)  # answered in 5 ms
+    assert not st.stale(stamp, stamp + sk + tr + int(limit) - 1_000)  # just inside
+    assert st.stale(stamp, stamp + sk + tr + int(limit) + 1_000)  # just past: the tick has closed
+    # a stall: the senses queued for 1 s arrive at once, each answered 0.3 ms after the last
+    t = stamp0 + 20 * P_ + sk + tr + 1_000_000_000
+    verdicts = []
+    for j, k in enumerate(range(20, 40)):
+        st.seen(k, stamp0 + k * P_, t + j * 300_000)
+        verdicts.append(st.stale(stamp0 + k * P_, t + j * 300_000 + 200_000))
+    # all but the newest few are older than 1.25 periods (the last ones were sent < 62.5 ms ago)
+    n_stale = sum(verdicts)
+    assert verdicts[:15] == [True] * 15 and not verdicts[-1], verdicts
+    assert 15 <= n_stale <= 19, n_stale
+    # a robot behind for the whole window: the least delay is its lag, so it keeps sending
+    st2 = StaleCommands(window=10)
+    for k in range(10):
+        st2.seen(k, stamp0 + k * P_, stamp0 + k * P_ + sk + 3 * P_)
+    assert not st2.stale(stamp0 + 9 * P_, stamp0 + 9 * P_ + sk + 3 * P_ + 1_000_000)
+    # a world that moved its schedule by 180 ms within the window: the period reads longer
+    st3 = StaleCommands(window=10)
+    for k in range(10):
+        s_k = stamp0 + k * P_ + (180_000_000 if k >= 5 else 0)
+        st3.seen(k, s_k, s_k + sk + tr)
+    s9 = stamp0 + 9 * P_ + 180_000_000
+    assert not st3.stale(s9, s9 + sk + tr + int(limit) + 1_000)
+    with pytest.raises(ValueError, match="window"):
+        StaleCommands(window=1)
+
+
 # ------------------------------------------------- membership events: lockstep == in-process
 
 

@@ -11,10 +11,16 @@ zenoh measures is payload + attachment: the bytes protocol.decode sees.
 Rates. The key robots publish once a tick to the world, robot/<i>/actuate for i < max_robots,
 get a minimum interval of 1 / max_hz between two messages of one session on one key
 (zenoh's downsampling on the router's ingress: per session, so a flooder on a key cannot use
-up the budget of the key's legitimate publisher; no burst allowance). A robot sends one of
-each per sense message, and between two lies at least its Brain step (>= ~0.2 ms, even when
-it works off queued senses after a stall), so the default DEFAULT_MAX_HZ (50 us) is far above
-any legitimate rate and cuts only a flood faster than that per key. The world's keys (sense,
+up the budget of the key's legitimate publisher; no burst allowance: zenoh's downsampling
+keeps one timestamp per key and session). A robot sends one actuate per sense message, and
+between two lies at least its Brain step (>= ~0.2 ms), so the default DEFAULT_MAX_HZ (50 us)
+cuts only a flood faster than that per key, with one exception: puts that queue up (the
+agent's or the router's process without the CPU for a while) reach the router back to back,
+and all but the first of them are cut. In lockstep that cannot happen (one sense in flight
+per robot). In realtime the queued ones are commands for ticks that have closed, which an
+agent no longer sends (agent.node.StaleCommands); what is left is rare: 0-45 cuts in a
+30 s realtime run of 48 robots on a loaded 2-core host (3-59 before), each counted late by
+the world, against 800-5400 late commands in all there. The world's keys (sense,
 clock, truth) get none: it legitimately sends them in bursts (a realtime world catching up,
 a lockstep tick with no robot takes microseconds), and the ACL keeps them the world's.
 
