@@ -14,6 +14,7 @@ import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -191,24 +192,54 @@ STALL_AT_S = 3.0  # simulated s (realtime at rate 1: wall s after the start)
 STALL_S = 1.0  # wall s the robot is stopped: 20 senses of 50 ms queue for it
 STALL_TICKS = round(STALL_S / 0.05)
 STALL_SLACK_TICKS = 4  # the senses of the last ~1.25 periods before SIGCONT are still answerable
-STALE_ARRIVALS_MAX = 5  # stale commands the world may still get (11-20 of them before, measured)
+STALE_SENT_MAX = 3  # stalled ticks whose command still comes after the tick (0-1 measured, 11 before)
 OTHERS_SKIPPED_MAX = 2  # commands the robots that kept up may skip (their first ticks, compiled code cold)
+
+
+class _TickTimes:
+    """When this test's session saw robot 1's sense and actuate of each tick."""
+
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.sense: dict[int, float] = {}
+        self.actuate: dict[int, float] = {}
+
+    def on(self, kind: str, cls):
+        def cb(sample) -> None:
+            now = time.monotonic()
+            msg, _, _ = P.decode(sample.payload.to_bytes(), cls)
+            with self.lock:
+                getattr(self, kind).setdefault(msg.k, now)
+        return cb
+
+    def sent_after_close(self, t0: float, t1: float) -> list[int]:
+        """Ticks k whose sense came between t0 and t1 and whose command came after the world
+        had sent tick k + 1 (tick k closed)."""
+        with self.lock:
+            return sorted(k for k, t in self.actuate.items() if t0 <= self.sense.get(k, -1.0) <= t1
+                          and k + 1 in self.sense and t > self.sense[k + 1])
 
 
 def test_a_realtime_robot_that_fell_behind_sends_no_command_the_world_must_discard(tmp_path):
     """A realtime robot stopped for STALL_S finds STALL_TICKS senses queued when it resumes.
     It answers each (its filters take every measurement) but sends only the commands whose
-    tick is still open: the world counts the stalled ticks late and gets (almost) no stale
-    arrivals. Before, it got one for every queued sense, all discarded, and their run in one
-    batch could make the router's no-burst rate bound cut the fresh command behind them."""
+    tick is still open: the world counts the stalled ticks late and gets (almost) none of its
+    commands after their tick. Before, it got one for every queued sense, all discarded, and
+    their run in one batch could make the router's no-burst rate bound cut the fresh command
+    behind them. This test's own session sees robot 1's senses and commands: a command of
+    the stalled ticks that comes after the sense of the next tick came after its tick closed
+    (without the skip: 11 of them, the router having cut the other 9)."""
     run = f"stall-{os.getpid()}"
+    times = _TickTimes()
     with Procs(tmp_path / "procs") as procs:
         ep = loopback_endpoint()
         procs.router(ep)
         session = client_session(ep)
         try:
             watch = ClockWatch()
-            sub = session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock)
+            subs = [session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock),
+                    session.declare_subscriber(P.key_robot(run, 1, "sense"), times.on("sense", P.Sense)),
+                    session.declare_subscriber(P.key_robot(run, 1, "actuate"), times.on("actuate", P.Actuate))]
             world = procs.start("world", "world", "hunt", "--connect", ep, "--run", run, "--robots", "3",
                                 "--duration", "8", "--clock", "realtime")
             agents = {i: procs.start(f"agent{i}", "agent", "--connect", ep, "--run", run, "--id", str(i))
@@ -216,12 +247,15 @@ def test_a_realtime_robot_that_fell_behind_sends_no_command_the_world_must_disca
             watch.wait_until(lambda c: c.state == "running" and c.t_s >= STALL_AT_S, RUN_TIMEOUT_S,
                              f"the clock to pass {STALL_AT_S} s")
             agents[1].signal(signal.SIGSTOP)
+            t_stop = time.monotonic()
             time.sleep(STALL_S)
             agents[1].signal(signal.SIGCONT)
+            t_cont = time.monotonic()
             assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
             for i, p in agents.items():
                 assert p.wait(EXIT_TIMEOUT_S) == 0, f"agent {i}: {p.stderr()[-2000:]}"
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
         finally:
             session.close()
     no_traceback(world, *agents.values())
@@ -229,11 +263,14 @@ def test_a_realtime_robot_that_fell_behind_sends_no_command_the_world_must_disca
     assert done, world.stderr()[-2000:]
     late, stale_arrivals = int(done.group(1)), int(done.group(2))
     skipped = re.search(r"did not send (\d+) command\(s\) whose tick the world had already closed", agents[1].stderr())
+    after_close = times.sent_after_close(t_stop, t_cont)  # the ticks robot 1 slept through
     print(f"\n[stall] robot 1 stopped {STALL_S:g} s ({STALL_TICKS} ticks): world late {late}, stale arrivals "
-          f"{stale_arrivals}; robot 1 did not send {skipped.group(1) if skipped else 0}")
+          f"{stale_arrivals}; robot 1 did not send {skipped.group(1) if skipped else 0}, sent {len(after_close)} "
+          f"after their tick {after_close}")
     assert skipped, agents[1].stderr()[-2000:]
     assert STALL_TICKS - STALL_SLACK_TICKS <= int(skipped.group(1)) <= STALL_TICKS + STALL_SLACK_TICKS
-    assert stale_arrivals <= STALE_ARRIVALS_MAX, world.stderr()[-2000:]
+    assert len(after_close) <= STALE_SENT_MAX, after_close
+    assert len(times.sense) >= 150, len(times.sense)  # the test saw the run (160 ticks)
     assert late >= STALL_TICKS - STALL_SLACK_TICKS  # the stalled ticks are still counted late
     for i in (0, 2):  # the others kept up and sent (almost) every command
         other = re.search(r"did not send (\d+) command", agents[i].stderr())
