@@ -7,7 +7,9 @@ Life of an agent:
   3. subscribe to its own sense topic, then declare the liveliness token hunt/<run>/alive/robot/<id>: the world adds the body at
      its next tick and sends sense messages from then on;
   4. for every sense message: Brain.step, publish actuate (the command and the radio's
-     broadcast: one message a tick to the world) and estimate (for the recorder);
+     broadcast: one message a tick to the world) and estimate (for the recorder); with a
+     realtime clock, a robot that fell behind leaves out the actuate of a tick the world has
+     already closed (StaleCommands);
   5. exit 0 when the clock says "done"; exit 1 with a clear message if the world vanishes.
 It never subscribes to truth. Malformed messages are counted and dropped.
 """
@@ -17,12 +19,12 @@ from __future__ import annotations
 import math
 import os
 import queue
-from collections import deque
 import signal
 import sys
 import threading
 import time
 import uuid
+from collections import deque
 
 import zenoh
 
