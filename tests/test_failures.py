@@ -192,7 +192,7 @@ STALL_AT_S = 3.0  # simulated s (realtime at rate 1: wall s after the start)
 STALL_S = 1.0  # wall s the robot is stopped: 20 senses of 50 ms queue for it
 STALL_TICKS = round(STALL_S / 0.05)
 STALL_SLACK_TICKS = 4  # the senses of the last ~1.25 periods before SIGCONT are still answerable
-STALE_SENT_MAX = 3  # stalled ticks whose command still comes after the tick (0-1 measured, 11 before)
+STALE_SENT_MAX = 3  # stalled ticks whose command still comes after the tick (1 measured, 13-18 before)
 OTHERS_SKIPPED_MAX = 2  # commands the robots that kept up may skip (their first ticks, compiled code cold)
 
 
@@ -228,7 +228,7 @@ def test_a_realtime_robot_that_fell_behind_sends_no_command_the_world_must_disca
     their run in one batch could make the router's no-burst rate bound cut the fresh command
     behind them. This test's own session sees robot 1's senses and commands: a command of
     the stalled ticks that comes after the sense of the next tick came after its tick closed
-    (without the skip: 11 of them, the router having cut the other 9)."""
+    (without the skip: 13-18 of the 20, the router having cut the others)."""
     run = f"stall-{os.getpid()}"
     times = _TickTimes()
     with Procs(tmp_path / "procs") as procs:
