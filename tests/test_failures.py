@@ -193,31 +193,42 @@ STALL_S = 1.0  # wall s the robot is stopped: 20 senses of 50 ms queue for it
 STALL_TICKS = round(STALL_S / 0.05)
 STALL_SLACK_TICKS = 4  # the senses of the last ~1.25 periods before SIGCONT are still answerable
 STALE_SENT_MAX = 3  # stalled ticks whose command still comes after the tick (1 measured, 13-18 before)
-OTHERS_SKIPPED_MAX = 2  # commands the robots that kept up may skip (their first ticks, compiled code cold)
+# commands each robot that was not stopped may skip, of 160: those of ticks it really fell behind on
+# (its first ticks, compiled code cold; robot 1's catch-up burst; the other tests' processes on the
+# same 2 cores): 0-1 measured alone, 1 with a CPU hog beside, 3 in CI. A rule that misjudged the
+# period or the clocks would skip most of them.
+OTHERS_SKIPPED_MAX = 8
 
 
 class _TickTimes:
-    """When this test's session saw robot 1's sense and actuate of each tick."""
+    """When this test's session saw each robot's sense and actuate of each tick."""
 
     def __init__(self):
         self.lock = threading.Lock()
-        self.sense: dict[int, float] = {}
-        self.actuate: dict[int, float] = {}
+        self.sense: dict[tuple[int, int], float] = {}  # (robot, k) -> monotonic s
+        self.actuate: dict[tuple[int, int], float] = {}
 
     def on(self, kind: str, cls):
         def cb(sample) -> None:
             now = time.monotonic()
             msg, _, _ = P.decode(sample.payload.to_bytes(), cls)
             with self.lock:
-                getattr(self, kind).setdefault(msg.k, now)
+                getattr(self, kind).setdefault((msg.robot, msg.k), now)
         return cb
 
-    def sent_after_close(self, t0: float, t1: float) -> list[int]:
-        """Ticks k whose sense came between t0 and t1 and whose command came after the world
-        had sent tick k + 1 (tick k closed)."""
+    def sent_after_close(self, robot: int, t0: float, t1: float) -> list[int]:
+        """Ticks k of this robot whose sense came between t0 and t1 and whose command came
+        after the world had sent tick k + 1 (tick k closed)."""
         with self.lock:
-            return sorted(k for k, t in self.actuate.items() if t0 <= self.sense.get(k, -1.0) <= t1
-                          and k + 1 in self.sense and t > self.sense[k + 1])
+            return sorted(k for (i, k), t in self.actuate.items() if i == robot
+                          and t0 <= self.sense.get((i, k), -1.0) <= t1
+                          and (i, k + 1) in self.sense and t > self.sense[(i, k + 1)])
+
+    def unanswered(self, robot: int) -> list[int]:
+        """Ticks of this robot with a sense and no command (the last tick aside)."""
+        with self.lock:
+            ks = [k for (i, k) in self.sense if i == robot]
+            return sorted(k for k in ks if k < max(ks) and (robot, k) not in self.actuate)
 
 
 def test_a_realtime_robot_that_fell_behind_sends_no_command_the_world_must_discard(tmp_path):
@@ -238,8 +249,8 @@ def test_a_realtime_robot_that_fell_behind_sends_no_command_the_world_must_disca
         try:
             watch = ClockWatch()
             subs = [session.declare_subscriber(P.key_world(run, "clock"), watch.on_clock),
-                    session.declare_subscriber(P.key_robot(run, 1, "sense"), times.on("sense", P.Sense)),
-                    session.declare_subscriber(P.key_robot(run, 1, "actuate"), times.on("actuate", P.Actuate))]
+                    *(session.declare_subscriber(P.key_robot(run, i, kind), times.on(kind, cls))
+                      for i in range(3) for kind, cls in (("sense", P.Sense), ("actuate", P.Actuate)))]
             world = procs.start("world", "world", "hunt", "--connect", ep, "--run", run, "--robots", "3",
                                 "--duration", "8", "--clock", "realtime")
             agents = {i: procs.start(f"agent{i}", "agent", "--connect", ep, "--run", run, "--id", str(i))
@@ -263,18 +274,19 @@ def test_a_realtime_robot_that_fell_behind_sends_no_command_the_world_must_disca
     assert done, world.stderr()[-2000:]
     late, stale_arrivals = int(done.group(1)), int(done.group(2))
     skipped = re.search(r"did not send (\d+) command\(s\) whose tick the world had already closed", agents[1].stderr())
-    after_close = times.sent_after_close(t_stop, t_cont)  # the ticks robot 1 slept through
+    after_close = times.sent_after_close(1, t_stop, t_cont)  # the ticks robot 1 slept through
+    others = {i: times.unanswered(i) for i in (0, 2)}
     print(f"\n[stall] robot 1 stopped {STALL_S:g} s ({STALL_TICKS} ticks): world late {late}, stale arrivals "
           f"{stale_arrivals}; robot 1 did not send {skipped.group(1) if skipped else 0}, sent {len(after_close)} "
-          f"after their tick {after_close}")
+          f"after their tick {after_close}; robots 0 and 2 left unanswered {others}")
     assert skipped, agents[1].stderr()[-2000:]
     assert STALL_TICKS - STALL_SLACK_TICKS <= int(skipped.group(1)) <= STALL_TICKS + STALL_SLACK_TICKS
     assert len(after_close) <= STALE_SENT_MAX, after_close
-    assert len(times.sense) >= 150, len(times.sense)  # the test saw the run (160 ticks)
+    assert len(times.sense) >= 3 * 150, len(times.sense)  # the test saw the run (160 ticks)
     assert late >= STALL_TICKS - STALL_SLACK_TICKS  # the stalled ticks are still counted late
     for i in (0, 2):  # the others kept up and sent (almost) every command
         other = re.search(r"did not send (\d+) command", agents[i].stderr())
-        assert other is None or int(other.group(1)) <= OTHERS_SKIPPED_MAX, agents[i].stderr()[-2000:]
+        assert other is None or int(other.group(1)) <= OTHERS_SKIPPED_MAX, (others[i], agents[i].stderr()[-2000:])
 
 
 ROUTER_DOWN_AT_WALL_S = 4.0  # s after the first running clock
