@@ -508,20 +508,19 @@ class TeammateBank:
         )
         return x, P
 
-    def _init_filters(self, recs: list, own_vel_prev) -> tuple[np.ndarray, np.ndarray]:
-        """_init_filter of every reception in recs at once: (x (n, 8), P (n, 8, 8)), the same
-        floats (math's exp, cos, sin and hypot per packet as there, the coefficients by numpy
-        on arrays as model.coefficients computes them; tests/test_estimate.py). A run's first
-        tick starts N - 1 filters in every robot: one at a time, that was ~0.6 ms of that
-        tick at 48 robots."""
+    def _init_filters(self, recs, own_vel_prev) -> tuple[np.ndarray, np.ndarray]:
+        """_init_filter of every reception in recs (a Receptions block or Reception rows) at
+        once: (x (n, 8), P (n, 8, 8)), the same floats (math's exp, cos, sin and hypot per
+        packet as there, the coefficients by numpy on arrays as model.coefficients computes
+        them; tests/test_estimate.py). A run's first tick starts N - 1 filters in every
+        robot: one at a time, that was ~0.6 ms of that tick at 48 robots; the block's columns
+        are read as they are (a Reception per packet was ~1.5 us more each)."""
         s, r = self.s, self.r
         k1 = r.inertia / (r.d * r.m)
-        n = len(recs)
-        rss = [rec.rss for rec in recs]
-        psi = [rec.psi for rec in recs]
-        theta = np.array([rec.theta for rec in recs], dtype=float)
-        v = np.array([rec.v for rec in recs], dtype=float)
-        phi = np.array([rec.phi for rec in recs], dtype=float)
+        block = Receptions.of(recs).array  # the packets' rows: their columns as they came
+        n = block.shape[0]
+        rss, psi = block[:, 1].tolist(), block[:, 2].tolist()
+        theta, v, phi = block[:, 3].copy(), block[:, 4].copy(), block[:, 5].copy()
         R = [math.exp((q - s.p0) / s.alpha) for q in rss]
         a1, a2, a3, *_ = model.coefficients(theta, phi, r.d, k1)
         ovx, ovy = float(own_vel_prev[0]), float(own_vel_prev[1])
@@ -571,15 +570,20 @@ class TeammateBank:
         if receptions:
             index = {j: n for n, j in enumerate(self.ids)}
             upd_rows, upd_z, upd_tau = [], [], []
-            new = []
-            for rec in receptions:
-                n = index.get(rec.sender)
-                if n is None:
-                    new.append(rec)
-                    continue
-                upd_rows.append(n)
-                upd_z.append(_teammate_z_list(rec.rss, rec.psi, rec.theta, rec.v, rec.phi))
-                upd_tau.append((rec.tau1, rec.tau2))
+            senders = receptions.senders()
+            if any(j in index for j in senders):
+                new_rows = []
+                for m, (j, rec) in enumerate(zip(senders, receptions)):
+                    n = index.get(j)
+                    if n is None:
+                        new_rows.append(m)
+                        continue
+                    upd_rows.append(n)
+                    upd_z.append(_teammate_z_list(rec.rss, rec.psi, rec.theta, rec.v, rec.phi))
+                    upd_tau.append((rec.tau1, rec.tau2))
+                new = receptions.array[new_rows]
+            else:  # newcomers only (every robot's first receptions of a run: N - 1 of them)
+                new = receptions.array
             if upd_rows:
                 # every filter heard once, in order (the usual tick): no gather / scatter
                 whole = upd_rows == list(range(len(self.ids)))
@@ -596,10 +600,9 @@ class TeammateBank:
                     self.P[rows] = Ps
                     self.tau[rows] = np.array(upd_tau)
                 self.last_heard[rows] = t_prev
-            if new:
-                xs, Ps = self._init_filters(new, own_vel_prev)
-                self._insert_many([(rec.sender, x0, P0, (rec.tau1, rec.tau2)) for rec, x0, P0 in zip(new, xs, Ps)],
-                                  t_prev)
+            if len(new):
+                xs, Ps = self._init_filters(Receptions(new), own_vel_prev)
+                self._insert_block(new[:, 0].astype(np.int64).tolist(), xs, Ps, new[:, 6:8], t_prev)
         if target_update is not None:
             target_update[0].update(target_update[1])
         self._drop_stale(t_prev)
@@ -747,20 +750,26 @@ class TeammateBank:
         one np.insert of each array per filter made that tick ~5 ms a robot at 48 robots,
         more than a realtime period for all of them on 2 cores; issue 15). The same arrays as
         one _insert after the other; a sender twice among them takes that path."""
-        ids = [j for j, *_ in new]
-        if len(new) == 1 or len(set(ids)) < len(ids):
-            for j, x0, P0, tau in new:
-                self._insert(j, x0, P0, tau, t)
+        self._insert_block([j for j, *_ in new], np.array([x0 for _, x0, _, _ in new], dtype=float),
+                           np.array([P0 for _, _, P0, _ in new], dtype=float),
+                           np.array([tau for *_, tau in new], dtype=float), t)
+
+    def _insert_block(self, ids: list[int], xs: np.ndarray, Ps: np.ndarray, taus: np.ndarray, t: float) -> None:
+        """_insert_many of the newcomers ids with their rows of xs (n, 8), Ps (n, 8, 8) and
+        taus (n, 2), as arrays (a run's first tick: no row-by-row lists of N - 1 filters)."""
+        if len(ids) == 1 or len(set(ids)) < len(ids):
+            for j, x0, P0, tau in zip(ids, xs, Ps, taus.tolist()):
+                self._insert(j, x0, P0, tuple(tau), t)
             return
         for j in ids:
             self.lost.pop(j, None)
         all_ids = self.ids + ids
         order = np.argsort(np.array(all_ids, dtype=np.int64), kind="stable")
         self.ids = [all_ids[n] for n in order.tolist()]
-        self.x = np.concatenate([self.x, np.array([x0 for _, x0, _, _ in new], dtype=float)])[order]
-        self.P = np.concatenate([self.P, np.array([P0 for _, _, P0, _ in new], dtype=float)])[order]
-        self.tau = np.concatenate([self.tau, np.array([tau for *_, tau in new], dtype=float)])[order]
-        self.last_heard = np.concatenate([self.last_heard, np.full(len(new), t)])[order]
+        self.x = np.concatenate([self.x, np.asarray(xs, dtype=float)])[order]
+        self.P = np.concatenate([self.P, np.asarray(Ps, dtype=float)])[order]
+        self.tau = np.concatenate([self.tau, np.asarray(taus, dtype=float)])[order]
+        self.last_heard = np.concatenate([self.last_heard, np.full(len(ids), t)])[order]
 
     def _insert(self, j, x0, P0, tau, t):
         self.lost.pop(j, None)

@@ -21,6 +21,7 @@ from agent.brain import Brain
 from agent.estimate import (
     TARGET_H,
     Reception,
+    Receptions,
     TargetFilter,
     TeammateBank,
     ekf_predict,
@@ -511,6 +512,30 @@ def test_a_ticks_newcomers_are_inserted_in_one_go_as_one_after_the_other(dupe):
     for name in ("x", "P", "tau", "last_heard"):
         np.testing.assert_array_equal(getattr(many, name), getattr(one, name))
     assert many.lost == one.lost == {40: 0.1}
+
+
+@pytest.mark.parametrize("dupe", [False, True])
+def test_a_first_tick_of_newcomers_only_starts_their_filters_from_the_block_as_one_at_a_time(dupe):
+    """A bank's step whose packets all come from newcomers (every robot's first receptions
+    of a run: N - 1 of them) starts their filters from the block's columns and inserts them
+    as arrays: exactly the filters _init_filter and _insert give packet by packet, then the
+    same prediction; a sender twice among them takes the one-by-one path."""
+    rng = np.random.default_rng(23)
+    senders = [14, 3, 27, 8, 1, 40, 19] + ([8] if dupe else [])
+    recs = [Reception(j, float(rng.uniform(-80, -30)), float(rng.uniform(-np.pi, np.pi)),
+                      float(rng.uniform(-np.pi, np.pi)), float(rng.uniform(-1, 2)), float(rng.uniform(-0.6, 0.6)),
+                      float(rng.normal()), float(rng.normal())) for j in senders]
+    own_vel, own_acc, t = (0.3, -0.2), (0.05, 0.1), 0.05
+    bank = TeammateBank(RobotParams(), SensorParams(), EstimatorParams(), 0.05)
+    bank.step(t, Receptions.of(recs), own_vel, own_acc)
+    ref = TeammateBank(RobotParams(), SensorParams(), EstimatorParams(), 0.05)
+    for rec in recs:
+        x0, P0 = ref._init_filter(rec, own_vel)
+        ref._insert(rec.sender, x0, P0, (rec.tau1, rec.tau2), t)
+    ref.step(t, [], own_vel, own_acc)  # nothing heard: the prediction alone
+    assert bank.ids == ref.ids == sorted(senders)
+    for name in ("x", "P", "tau", "last_heard"):
+        np.testing.assert_array_equal(getattr(bank, name), getattr(ref, name))
 
 
 def test_newcomers_filters_started_at_once_equal_one_at_a_time():
