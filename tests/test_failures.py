@@ -198,6 +198,7 @@ STALE_SENT_MAX = 3  # stalled ticks whose command still comes after the tick (1 
 # same 2 cores): 0-1 measured alone, 1 with a CPU hog beside, 3 in CI. A rule that misjudged the
 # period or the clocks would skip most of them.
 OTHERS_SKIPPED_MAX = 8
+ALL_LATE_TICKS_MAX = 4  # ticks the world counts every robot late in (the stall is one robot's; 0 measured)
 
 
 class _TickTimes:
@@ -270,20 +271,25 @@ def test_a_realtime_robot_that_fell_behind_sends_no_command_the_world_must_disca
         finally:
             session.close()
     no_traceback(world, *agents.values())
-    done = re.search(r"late (\d+) \(stale arrivals (\d+)\)", world.stderr())
+    done = re.search(r"late (\d+) \(stale arrivals (\d+)\) in (\d+) tick\(s\), (\d+) of them with every robot late",
+                     world.stderr())
     assert done, world.stderr()[-2000:]
-    late, stale_arrivals = int(done.group(1)), int(done.group(2))
+    late, stale_arrivals, late_ticks, all_late = map(int, done.groups())
     skipped = re.search(r"did not send (\d+) command\(s\) whose tick the world had already closed", agents[1].stderr())
     after_close = times.sent_after_close(1, t_stop, t_cont)  # the ticks robot 1 slept through
     others = {i: times.unanswered(i) for i in (0, 2)}
     print(f"\n[stall] robot 1 stopped {STALL_S:g} s ({STALL_TICKS} ticks): world late {late}, stale arrivals "
           f"{stale_arrivals}; robot 1 did not send {skipped.group(1) if skipped else 0}, sent {len(after_close)} "
-          f"after their tick {after_close}; robots 0 and 2 left unanswered {others}")
+          f"after their tick {after_close}; robots 0 and 2 left unanswered {others}; late in {late_ticks} "
+          f"tick(s), every robot in {all_late}")
     assert skipped, agents[1].stderr()[-2000:]
     assert STALL_TICKS - STALL_SLACK_TICKS <= int(skipped.group(1)) <= STALL_TICKS + STALL_SLACK_TICKS
     assert len(after_close) <= STALE_SENT_MAX, after_close
     assert len(times.sense) >= 3 * 150, len(times.sense)  # the test saw the run (160 ticks)
     assert late >= STALL_TICKS - STALL_SLACK_TICKS  # the stalled ticks are still counted late
+    # robot 1's stall is one robot's: its ticks are late ticks, and the others answered most of them
+    assert STALL_TICKS - STALL_SLACK_TICKS <= late_ticks <= late, (late_ticks, late)
+    assert all_late <= ALL_LATE_TICKS_MAX, all_late
     for i in (0, 2):  # the others kept up and sent (almost) every command
         other = re.search(r"did not send (\d+) command", agents[i].stderr())
         assert other is None or int(other.group(1)) <= OTHERS_SKIPPED_MAX, (others[i], agents[i].stderr()[-2000:])

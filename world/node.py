@@ -181,6 +181,8 @@ class WorldNode:
         self._pending_gone: dict[int, tuple[float, int]] = {}  # realtime: rid -> (when, gen)
         self._session = None
         self.late = 0  # robot-ticks whose command was not there when the tick closed
+        self.late_ticks = 0  # ticks with a late command; of them, with every live robot's late:
+        self.all_late_ticks = 0  # a stall of the host or the world rather than of one robot
         self.overruns = 0  # realtime: ticks the world itself sent too late, which moved its schedule
         self.overrun_s = 0.0  # s wall the schedule moved by in all
         self.stale = 0  # actuate messages that arrived after their tick closed
@@ -524,6 +526,9 @@ class WorldNode:
                 for rid in missing:
                     self.misses[rid] = self.misses.get(rid, 0) + 1
                 self.late += len(missing)  # held (realtime) or waited for in vain (lockstep)
+                if missing:
+                    self.late_ticks += 1
+                    self.all_late_ticks += len(missing) == len(live)
                 force = w.true_force()
                 states = [w.robots[rid].tolist() for rid in live]
                 target = w.target.tolist()
@@ -565,7 +570,9 @@ class WorldNode:
             pub_clock.put(P.encode(P.Clock(steps, steps * dt, "done", tuple(w.ids()))))
             log(
                 f"run '{run}' done: {steps} ticks in {wall:.2f} s wall ({steps * dt / wall:.1f}x real time), "
-                f"rejected {self.rejected}, late {self.late} (stale arrivals {self.stale}), "
+                f"rejected {self.rejected}, late {self.late} (stale arrivals {self.stale})"
+                + (f" in {self.late_ticks} tick(s), {self.all_late_ticks} of them with every robot late"
+                   if self.late else "") + ", "
                 f"rejected commands {w.rejected_commands}, robot tokens kept through router outages "
                 f"{self.tokens_kept}, "
                 f"latency p50 {p50:.2f} ms p99 {p99:.2f} ms"
