@@ -541,7 +541,7 @@ class TeammateBank:
         P[:, 4, 4], P[:, 6, 6], P[:, 7, 7] = s.sigma_theta**2, s.sigma_v**2, s.sigma_phi**2
         return x, P
 
-    def step(self, t_prev: float, receptions: list[Reception], own_vel_prev, own_acc_prev) -> None:
+    def step(self, t_prev: float, receptions: Receptions | list[Reception], own_vel_prev, own_acc_prev) -> None:
         """Update with the receptions of t_{k-1}, then predict every filter to t_k.
 
         own_vel_prev, own_acc_prev: robot i's centre velocity and acceleration over

@@ -432,26 +432,33 @@ def _brains_after(sc, ticks: int, bank_compiled: bool = True, target_compiled: b
     return brains, world.sense()
 
 
-@pytest.mark.parametrize("poison, status", [("teammate at range 0", 1), ("target covariance not PD", 2)])
+@pytest.mark.parametrize("poison, status", [("teammate at range 0", 1), ("target covariance not PD", 2),
+                                            ("safety layer not finite", 3)])
 def test_a_tick_the_fused_kernel_declines_runs_the_separate_steps(poison, status, monkeypatch):
     """When the fused kernel declines (the bank's or the target's innovation covariance
-    cannot be factored), nothing it computed is kept and the separate steps run: the same
-    outcome as a brain without the fused call (the separate kernels decline too, and the
-    numpy reference paths run, exactly as before the fused call existed)."""
+    cannot be factored, or the safety layer's acceleration is not finite), nothing it
+    computed is kept and the separate steps run: the same outcome as a brain without the
+    fused call (the separate kernels decline too, and the numpy reference paths run, exactly
+    as before the fused call existed)."""
     import copy
+    import dataclasses
 
     sc = Scenario(run=RunParams(duration_s=5.0, robots=4, seed=2))
     brains, senses = _brains_after(sc, 40)
     calls = _spy_brain_tick(monkeypatch)
-    b = brains[0]
+    b, sense = brains[0], senses[0]
     if status == 1:
         b.bank.x[1, 0] = b.bank.x[1, 2] = 0.0
-    else:
+    elif status == 2:
         b.target.P = -np.eye(4)
+    else:  # a return 1 m off and a teammate's velocity infinite: the group law is not finite
+        assert sc.control.safety
+        sense = dataclasses.replace(sense, proximity=((1.0, 0.3),))
+        b.bank.x[1, 1] = np.inf
     ref = copy.deepcopy(b)
     ref._tick_k = None
-    got = outcome(lambda: b.step(senses[0]), lambda: (b.bank.x, b.bank.P, b.target.x, b.target.P))
-    want = outcome(lambda: ref.step(senses[0]), lambda: (ref.bank.x, ref.bank.P, ref.target.x, ref.target.P))
+    got = outcome(lambda: b.step(sense), lambda: (b.bank.x, b.bank.P, b.target.x, b.target.P))
+    want = outcome(lambda: ref.step(sense), lambda: (ref.bank.x, ref.bank.P, ref.target.x, ref.target.P))
     assert [c[0] for c in calls] == [status]
     assert_same_outcome(got, want)
 
