@@ -744,19 +744,13 @@ class TeammateBank:
             )  # fmt: skip
         return values
 
-    def _insert_many(self, new: list, t: float) -> None:
-        """_insert of every (j, x0, P0, tau) in `new`, in order, heard at t: the filters of a
-        tick's newcomers placed by id in one go (a run's first tick brings N - 1 of them, and
-        one np.insert of each array per filter made that tick ~5 ms a robot at 48 robots,
-        more than a realtime period for all of them on 2 cores; issue 15). The same arrays as
-        one _insert after the other; a sender twice among them takes that path."""
-        self._insert_block([j for j, *_ in new], np.array([x0 for _, x0, _, _ in new], dtype=float),
-                           np.array([P0 for _, _, P0, _ in new], dtype=float),
-                           np.array([tau for *_, tau in new], dtype=float), t)
-
     def _insert_block(self, ids: list[int], xs: np.ndarray, Ps: np.ndarray, taus: np.ndarray, t: float) -> None:
-        """_insert_many of the newcomers ids with their rows of xs (n, 8), Ps (n, 8, 8) and
-        taus (n, 2), as arrays (a run's first tick: no row-by-row lists of N - 1 filters)."""
+        """_insert of every newcomer ids[n] with its rows xs[n] (8,), Ps[n] (8, 8) and taus[n]
+        (2,), in order, heard at t: the filters of a tick's newcomers placed by id in one go,
+        as arrays (a run's first tick brings N - 1 of them, and one np.insert of each array
+        per filter made that tick ~5 ms a robot at 48 robots, more than a realtime period for
+        all of them on 2 cores; issue 15). The same arrays as one _insert after the other; a
+        sender twice among them takes that path."""
         if len(ids) == 1 or len(set(ids)) < len(ids):
             for j, x0, P0, tau in zip(ids, xs, Ps, taus.tolist()):
                 self._insert(j, x0, P0, tuple(tau), t)

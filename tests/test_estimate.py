@@ -489,7 +489,7 @@ def test_escape_force_estimate_with_exact_positions_equals_eq41():
 
 @pytest.mark.parametrize("dupe", [False, True])
 def test_a_ticks_newcomers_are_inserted_in_one_go_as_one_after_the_other(dupe):
-    """TeammateBank._insert_many (a run's first tick brings N - 1 newcomers at once) leaves
+    """TeammateBank._insert_block (a run's first tick brings N - 1 newcomers at once) leaves
     exactly the arrays that one _insert after the other leaves: filters by id, the lost
     teammates' records cleared; a sender twice among them takes the one-by-one path."""
     rng = np.random.default_rng(21)
@@ -502,7 +502,8 @@ def test_a_ticks_newcomers_are_inserted_in_one_go_as_one_after_the_other(dupe):
             bank._insert(j, np.full(8, float(j)), np.eye(8) * j, (0.0, 1.0), 0.5)
         bank.lost = {17: 0.2, 40: 0.1}
         if batched:
-            bank._insert_many(new, 1.0)
+            bank._insert_block([j for j, *_ in new], np.array([x0 for _, x0, _, _ in new]),
+                               np.array([P0 for _, _, P0, _ in new]), np.array([tau for *_, tau in new]), 1.0)
         else:
             for j, x0, P0, tau in new:
                 bank._insert(j, x0, P0, tau, 1.0)

@@ -19,7 +19,7 @@ agent's or the router's process without the CPU for a while) reach the router ba
 and all but the first of them are cut. In lockstep that cannot happen (one sense in flight
 per robot). In realtime the queued ones are commands for ticks that have closed, which an
 agent no longer sends (agent.node.StaleCommands); what is left is rare: 0-27 cuts in a
-30 s realtime run of 48 robots on a loaded 2-core host (3-59 before), each counted late by
+30 s realtime run of 48 robots on a loaded 2-core host (6-59 before), each counted late by
 the world, against 260-5400 late commands in all there (docs/BENCHMARKS.md, session 14). The world's keys (sense,
 clock, truth) get none: it legitimately sends them in bursts (a realtime world catching up,
 a lockstep tick with no robot takes microseconds), and the ACL keeps them the world's.
