@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import os
 import re
+import sys
+import threading
+import time
 import uuid
 
 import pytest
@@ -24,6 +27,38 @@ def run_name(request):
     """A run name unique to this test and process (runs on one router stay apart)."""
     stem = re.sub(r"[^A-Za-z0-9]+", "-", request.node.name).strip("-")[:40]
     return f"{stem}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+
+
+# ------------------------------------------------------------------ the kernels, compiled once
+
+
+KERNELS_NOTICE_AFTER_S = 1.0  # loading a filled cache takes far less; compiling takes ~10 s
+
+
+def pytest_configure(config):
+    """Compile the estimator kernels (agent/kernels.py) before any test process starts, once
+    for the whole session: in the controller of `-n auto`, or in the one process of `-n 0`.
+
+    On a fresh checkout numba's cache is empty, and without this the first tests would each
+    compile the kernels in every process that needs them at once (the two workers, the agents
+    they start), ~10 s of CPU each: 30-50 s of a 2-core run measured. Every test process then
+    loads the cache in milliseconds. Tests of the compile itself use a cache dir of their own."""
+    if hasattr(config, "workerinput"):  # an xdist worker: the controller has done it
+        return
+    from agent import kernels
+
+    t0 = time.perf_counter()
+    notice = threading.Timer(KERNELS_NOTICE_AFTER_S, lambda: print(
+        "tests: compiling the estimator kernels for this checkout (once; ~10 s on 2 cores) ...",
+        file=sys.stderr, flush=True))
+    notice.start()
+    try:
+        _took, compiled = kernels.prepare()
+    finally:
+        notice.cancel()
+    if compiled:
+        print(f"tests: compiled the estimator kernels in {time.perf_counter() - t0:.1f} s; later runs load them",
+              file=sys.stderr, flush=True)
 
 
 # ------------------------------------------------------------------ xdist: grouping and order

@@ -26,6 +26,7 @@ from websockets.sync.client import connect
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 MESSAGE_DATA = 0x01
+CLOSE_TIMEOUT_S = 1.0  # the close handshake (websockets defaults to 10 s)
 _HEAD = struct.Struct("<BIQ")
 
 
@@ -71,8 +72,11 @@ class LiveClient:
                     raise AssertionError(f"no live server on {self.url} within {timeout_s:g} s") from None
                 time.sleep(0.05)
         # entered as a context manager (websockets >= 17.1 warns otherwise); close() leaves it
+        # ping_interval None: a stalled client stays connected; close_timeout: a client that
+        # stopped reading never sees the server's close frame (or its end of the connection)
+        # behind the backlog it left unread, and close() gives up on the handshake after this
         self.ws = connect(self.url, sock=sock, subprotocols=[SUBPROTOCOL], max_size=None, open_timeout=10,
-                          ping_interval=None).__enter__()  # a stalled client stays connected
+                          ping_interval=None, close_timeout=CLOSE_TIMEOUT_S).__enter__()
         assert self.ws.subprotocol == SUBPROTOCOL, self.ws.subprotocol
         wanted = None if self.topics is None else set(self.topics)
         while True:  # serverInfo, then advertise (possibly several); subscribe once all wanted are in
