@@ -73,6 +73,12 @@ def settings(mode: str, connect: list[str] | tuple[str, ...] = (), listen: list[
         "mode": json.dumps(mode),
         "scouting/multicast/enabled": "false",
         "scouting/gossip/enabled": "false",
+        # zenoh's shared memory is on by default: a put above 3072 bytes between processes
+        # of one host goes through a 16 MiB pool that each process maps, and watchdog threads,
+        # on first use. A sense of 48 robots (47 packets of 64 bytes) is past that: every
+        # process paid the set-up in ticks 1-3, ~3 ms of CPU each, and those ticks were late
+        # for nearly every robot (issue 15). Messages of a few KB gain nothing from it.
+        "transport/shared_memory/enabled": "false",
     }
     if connect:
         out["connect/endpoints"] = json.dumps(list(connect))

@@ -270,6 +270,63 @@ def test_robots_join_and_leave_a_running_world(procs, endpoint, session, run_nam
         assert {0, 2} <= set(m.robots), k
 
 
+# ------------------------------------------------------------------ zenoh's shared memory stays off
+
+
+SHM_SENSE_ROBOTS = 48  # issue 15's largest realtime run
+SHM_PUTS = 10
+SHM_PUT_GAP_S = 0.02
+SHM_THREAD_PREFIX = "Watchdog"  # zenoh's shared-memory watchdog threads ("Watchdog Confir", "Watchdog Valida")
+
+
+def _threads(pid: int | str = "self") -> list[str]:
+    out = []
+    for t in os.listdir(f"/proc/{pid}/task"):
+        try:
+            with open(f"/proc/{pid}/task/{t}/comm") as f:
+                out.append(f.read().strip())
+        except OSError:  # the thread ended meanwhile
+            pass
+    return out
+
+
+def test_no_session_sets_up_zenohs_shared_memory(procs):
+    """A sense of 48 robots is larger than zenoh's default shared-memory threshold; had our
+    sessions left zenoh's shared memory on, its first such put would make the router and both
+    ends set it up (a 16 MiB pool mapped, watchdog threads): measured ~3 ms of CPU in every
+    process at once in ticks 1-3 of a 48-robot realtime run, which left those ticks late for
+    nearly every robot (agent/transport.py, issue 15). Real router, real sessions: the sense
+    arrives intact and no process runs a shared-memory watchdog."""
+    default = json.loads(zenoh.Config().get_json("transport/shared_memory"))
+    threshold = default["transport_optimization"]["message_size_threshold"]
+    receptions = [(float(j), -40.0, 0.1 * j, 0.0, 0.5, 0.0, 0.0, 0.0) for j in range(1, SHM_SENSE_ROBOTS)]
+    sense = P.Sense(robot=0, k=1, t_s=0.05, theta=0.0, v=0.0, phi=0.0, tau_prev=(0.0, 0.0), u_prev=(0.0, 0.0),
+                    camera=(10.0, 0.1), tracer=(9.0, 1.0), receptions=receptions, n_alive=SHM_SENSE_ROBOTS)
+    data = P.encode(sense, 1, 0)
+    assert default["enabled"] and len(data) > threshold, (default, len(data))  # what the setting is for
+
+    ep = loopback_endpoint()
+    router = procs.router(ep)
+    pub_s, sub_s = client_session(ep), client_session(ep)
+    got = []
+    try:
+        key = f"hunt/shm-{uuid.uuid4().hex[:8]}/robot/0/sense"
+        sub = sub_s.declare_subscriber(key, lambda sample: got.append(sample.payload.to_bytes()))
+        pub = pub_s.declare_publisher(key)
+        wait_for(lambda: pub.matching_status.matching, MATCH_TIMEOUT_S, "the subscriber to match")
+        for _ in range(SHM_PUTS):  # at a robot's pace (zenoh sets its pool up lazily, off the put)
+            pub.put(data)
+            time.sleep(SHM_PUT_GAP_S)
+        wait_for(lambda: len(got) == SHM_PUTS, MATCH_TIMEOUT_S, f"{SHM_PUTS} senses to arrive")
+        assert all(g == data for g in got)
+        here, there = _threads(), _threads(router.pid)
+        sub.undeclare()
+    finally:
+        pub_s.close()
+        sub_s.close()
+    assert not [t for t in here + there if t.startswith(SHM_THREAD_PREFIX)], (here, there)
+
+
 # ------------------------------------------------------------------ 3. robots never see truth
 
 
