@@ -355,6 +355,24 @@ def _floats(v, path, n, nan_ok=False) -> tuple[float, ...]:
     return tuple(_float(x, f"{path}[{i}]", nan_ok) for i, x in enumerate(_list(v, path, n)))
 
 
+def _pairs(v, path) -> tuple[tuple[float, float], ...]:
+    """A list of [float, float] (Sense.proximity). Fast path: every item a list of two floats
+    within +-MAX_ABS (a crowd of 48 robots has ~10, each checked by _floats with its own
+    path string cost ~2 us); anything else takes the checking path, which names the item."""
+    if type(v) is list and len(v) <= MAX_ITEMS:
+        out = []
+        for p in v:
+            if type(p) is not list or len(p) != 2:
+                break
+            a, b = p
+            if type(a) is not float or type(b) is not float or not (-MAX_ABS <= a <= MAX_ABS and -MAX_ABS <= b <= MAX_ABS):
+                break
+            out.append((a, b))
+        else:
+            return tuple(out)
+    return tuple(_floats(p, f"{path}[{i}]", 2) for i, p in enumerate(_list(v, path)))
+
+
 def _str(v, path, choices=None, max_len=256) -> str:
     if not isinstance(v, str):
         raise _fail(path, "expected a string", v)
@@ -467,9 +485,7 @@ def _decode_fields(name: str, d: dict):
             tracer=None if tr is None else _floats(tr, "tracer", 2),
             receptions=_receptions(g("receptions")),
             n_alive=_int(g("n_alive"), "n_alive"),
-            proximity=tuple(
-                _floats(p, f"proximity[{i}]", 2) for i, p in enumerate(_list(g("proximity"), "proximity"))
-            ),
+            proximity=_pairs(g("proximity"), "proximity"),
         )
     if name == "Actuate":
         radio = g("radio")

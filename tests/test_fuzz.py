@@ -539,6 +539,37 @@ def test_the_receptions_block_is_checked_packet_by_packet(M, path, monkeypatch):
     assert (len(calls) >= 30) == path.startswith("kernel")  # the path under test ran (30 bad blocks)
 
 
+def test_the_proximity_list_is_checked_return_by_return():
+    """Not random: Sense.proximity (a list of [range, bearing]) decodes by a fast path when
+    every return is two floats in bounds; each bad return or value is refused naming it,
+    whichever item is bad, and ints and an empty list decode as the checking path has them."""
+    rets = tuple((1.0 + 0.5 * n, -3.0 + 0.6 * n) for n in range(10))
+    msg = dataclasses.replace(VALID[0], proximity=rets)
+    d = wire(msg)
+    got, _, _ = P.decode(pack(d), P.Sense)
+    assert got == msg and got.proximity == rets and all(type(r) is tuple for r in got.proximity)
+    bad_values = [math.nan, math.inf, -math.inf, P.MAX_ABS * 2, "1.0", None, True]
+    for i in (0, 4, 9):
+        for j in (0, 1):
+            for value in bad_values:
+                items = [list(r) for r in rets]
+                items[i][j] = value
+                with pytest.raises(P.ProtocolError, match=re.escape(f"field 'proximity[{i}][{j}]'")):
+                    P.decode(pack({**d, "proximity": items}), P.Sense)
+        for item in ([1.0], [1.0, 2.0, 3.0], 1.0, None, {"r": 1.0}):
+            items = [list(r) for r in rets]
+            items[i] = item
+            with pytest.raises(P.ProtocolError, match=re.escape(f"field 'proximity[{i}]'")):
+                P.decode(pack({**d, "proximity": items}), P.Sense)
+    for v in (None, 1.0, {"a": 1}, [[1.0, 2.0]] * (P.MAX_ITEMS + 1)):
+        with pytest.raises(P.ProtocolError, match="field 'proximity'"):
+            P.decode(pack({**d, "proximity": v}), P.Sense)
+    ints, _, _ = P.decode(pack({**d, "proximity": [[2, 1], [3.0, 0]]}), P.Sense)
+    assert ints.proximity == ((2.0, 1.0), (3.0, 0.0)) and all(type(x) is float for r in ints.proximity for x in r)
+    empty, _, _ = P.decode(pack({**d, "proximity": []}), P.Sense)
+    assert empty.proximity == ()
+
+
 def test_the_compiled_receptions_check_decides_as_numpy_does(monkeypatch):
     """Random: 3000 blocks of 1-40 packets, most with one to three bad values (NaN, +-inf,
     out of range, a fractional or negative sender, values just inside and just outside each
