@@ -508,7 +508,9 @@ def test_agent_asking_for_an_id_in_use_is_refused(procs, endpoint, session, run_
 
 
 def start_up_and_collect_children(procs: Procs, run: str, *args: str):
-    up = procs.start("up", "up", "hunt", "--run", run, *args)
+    # recorded (the recorder is one of the children) into the test's folder: `hunt up`'s
+    # default, runs/ of the checkout, would gain a file each time the tests run
+    up = procs.start("up", "up", "hunt", "--run", run, "--record", str(procs.out_dir / f"{run}.mcap"), *args)
     kids: dict[int, int] = {}
 
     def started() -> bool:
