@@ -45,6 +45,9 @@ def pytest_configure(config):
     loads the cache in milliseconds. Tests of the compile itself use a cache dir of their own."""
     if hasattr(config, "workerinput"):  # an xdist worker: the controller has done it
         return
+    opt = config.option
+    if getattr(opt, "help", False) or getattr(opt, "collectonly", False) or getattr(opt, "version", False):
+        return  # nothing runs
     from agent import kernels
 
     t0 = time.perf_counter()
