@@ -202,6 +202,47 @@ def test_the_stop_settles_bodies_that_push_each_other_back_in_turn():
     assert s["min_clearance_m"] >= 0.0, s["min_clearance_m"]
 
 
+def test_a_pair_that_overlaps_already_is_left_as_it_is():
+    """Two cars placed inside each other (0.5 m deep), driving apart at 1 m/s: the stop response
+    has no pose to take them back to, so they go on and part (before session 17 the fallback
+    round took every pair still overlapping back to t_k, itself included: they stood frozen)."""
+    sc = Scenario(run=RunParams(robots=2))
+    w = World(sc)
+    w.add_robot(0, np.array([0.0, -1.0, 0.0, 0.0, math.pi, 0.0, 1.0, 0.0]))
+    w.add_robot(1, np.array([1.5, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0]))
+    w.target = np.array([0.0, 0.0, 30.0, 0.0])
+    start = [w.robots[i][0] for i in (0, 1)]
+    for _ in range(20):  # 1 s
+        w.step({0: (0.0, 0.0), 1: (0.0, 0.0)})
+    moved = [abs(w.robots[i][0] - start[i]) for i in (0, 1)]
+    assert min(moved) > 0.5, moved
+    poses = [tuple(w.robots[i][[0, 2, 4]]) for i in (0, 1)]
+    assert collide.rect_rect(poses[0], poses[1], HL, HW) > 0.0
+    assert [(a, b) for _, a, b, _ in w.contacts] == [(0, 1)]  # one event: they were touching
+
+
+@pytest.mark.parametrize("n", [16, 32, 64])
+def test_spawned_robots_never_start_inside_each_other(n):
+    """The spawn rule's default box holds about a dozen robots 3 m apart; a crowd's later
+    robots find room in a wider box (before session 17 they took their 200th draw wherever it
+    fell: 17 overlapping pairs at t = 0 in the 32-robot hunt, the deepest 1.2 m)."""
+    sc = load_scenario("hunt", robots=n)
+    w = World(sc)
+    for i in range(n):
+        w.add_robot(i)
+    ini = sc.initial
+    p = np.array([w.robots[i][[0, 2, 4]] for i in range(n)])
+    iu, ju = np.triu_indices(n, 1)
+    centre = np.hypot(p[ju, 0] - p[iu, 0], p[ju, 1] - p[iu, 1])
+    assert centre.min() >= ini.spawn_min_separation, centre.min()
+    assert collide.rect_rect_np(p[iu], p[ju], HL, HW).min() > 0.0
+    # the first dozen found room in the box itself (their spawn is the one before the change)
+    cx, cy = sc.initial.target[0] + ini.spawn_center[0], sc.initial.target[2] + ini.spawn_center[1]
+    first = p[:12]
+    assert np.all(np.abs(first[:, 0] - cx) <= ini.spawn_half_extent[0])
+    assert np.all(np.abs(first[:, 1] - cy) <= ini.spawn_half_extent[1])
+
+
 # ------------------------------------------------------------------------------ proximity
 
 

@@ -405,8 +405,8 @@ def test_the_fused_tick_equals_the_separate_steps(scenario, robots, duration, mo
     assert len(ran) >= 0.85 * ticks
     assert all(c[1] == robots - 1 for c in ran)
     assert near > 0.5 * len(ran)  # the safety layer runs inside the fused call
-    if robots == 32:
-        assert holds > 50  # and holds bodies apart there
+    if robots == 32:  # and holds bodies apart there: 22 robot-ticks since the spawn keeps
+        assert holds >= 10  # bodies apart (session 17; before, overlapping spawns gave > 50)
 
 
 def _brains_after(sc, ticks: int, bank_compiled: bool = True, target_compiled: bool = True):

@@ -36,6 +36,9 @@ KEY_RADIO = 3  # radio faults: packet-loss draws, per receiver
 KEY_PROXIMITY = 4  # proximity sensor noise, per robot (its own stream: no other draw moves)
 RADIO_NUMPY_MIN_PAIRS = 42  # (receiver, sender) pairs from which World.radio works in numpy (7 robots)
 PROXIMITY_NUMPY_MIN_ROBOTS = 8  # robots from which World._proximity finds its pairs in numpy
+SPAWN_TRIES = 200  # spawn rule: draws in one box before it widens
+SPAWN_WIDEN = 1.25  # spawn rule: the box's growth when SPAWN_TRIES draws found no free spot
+SPAWN_MAX_WIDENINGS = 40  # spawn rule: then it gives up (1.25^40 ~ 7500 times the box)
 
 
 def generator(seed: int, *key: int) -> np.random.Generator:
@@ -80,10 +83,14 @@ class World:
         """Initial state of `robot`: from [initial].robots if listed, else the spawn rule.
 
         Spawn rule: uniform in a box of half extents spawn_half_extent around
-        target + spawn_center, heading U(-spread, spread) (0 = +x), v = 0, Phi = 0, at least
-        spawn_min_separation from every present robot (rejection sampling, 200 tries). A
-        robot that joins after t = 0 uses join_spawn_center / join_spawn_half_extent where
-        set (nearer the target: the group it joins is already there).
+        target + spawn_center, heading U(-spread, spread) (0 = +x), v = 0, Phi = 0,
+        at least spawn_min_separation, and at least a car's bounding diameter 2 hypot(d, w/2)
+        so that no two footprints overlap, from every present robot (rejection sampling; after
+        SPAWN_TRIES draws without a free spot the box grows by SPAWN_WIDEN: the default box
+        holds about a dozen robots 3 m apart, and until issue 15's session 17 a crowd's later
+        robots took their 200th draw wherever it fell, inside another car). A robot that joins
+        after t = 0 uses join_spawn_center / join_spawn_half_extent where set (nearer the
+        target: the group it joins is already there).
         """
         ini = self.sc.initial
         rp = self.sc.robot
@@ -99,11 +106,18 @@ class World:
         cx = self.target[0] + center[0]
         cy = self.target[2] + center[1]
         others = [s[[0, 2]] for s in self.robots.values()]
-        for _ in range(200):
-            x = cx + rng.uniform(-half[0], half[0])
-            y = cy + rng.uniform(-half[1], half[1])
-            if all(math.hypot(x - o[0], y - o[1]) >= ini.spawn_min_separation for o in others):
+        sep = max(ini.spawn_min_separation, 2.0 * self.rc)  # no two spawned footprints overlap
+        hx, hy = half
+        for attempt in range(1, SPAWN_TRIES * SPAWN_MAX_WIDENINGS + 1):
+            x = cx + rng.uniform(-hx, hx)
+            y = cy + rng.uniform(-hy, hy)
+            if all(math.hypot(x - o[0], y - o[1]) >= sep for o in others):
                 break
+            if attempt % SPAWN_TRIES == 0:  # the box is full: widen it
+                hx, hy = max(hx * SPAWN_WIDEN, sep), max(hy * SPAWN_WIDEN, sep)
+        else:
+            raise ValueError(f"robot {robot}: no spawn spot {sep:g} m from the {len(others)} robots present "
+                             f"in {SPAWN_TRIES * SPAWN_MAX_WIDENINGS} draws")
         th = math.radians(rng.uniform(-ini.spawn_heading_spread_deg, ini.spawn_heading_spread_deg))
         return np.array([x, 0.0, y, 0.0, th, 0.0, 0.0, 0.0])
 
@@ -502,7 +516,8 @@ class World:
                         cur[x] = collide._lerp_pose(old[x], cur[x], f)
                         moved.add(x)
                 stopped |= moved
-                if not moved:
+                if not moved:  # every pair left overlapped already at t_k: left as it is
+                    todo = []
                     break
                 todo = [p for p in near if (p[0] in moved or p[1] in moved)
                         and collide.signed_distance(cur[p[0]], cur[p[1]], hl, hw, r_t) < 0.0
@@ -513,9 +528,9 @@ class World:
                 for a, b in todo:  # the bodies of each pair still overlapping go back to t_k
                     cur[a], cur[b] = old[a], old[b]
                     stopped |= {a, b}
-                todo = [p for p in near if collide.signed_distance(cur[p[0]], cur[p[1]], hl, hw, r_t) < 0.0
-                        and collide.signed_distance(old[p[0]], old[p[1]], hl, hw, r_t) >= 0.0
-                        and (cur[p[0]] != old[p[0]] or cur[p[1]] != old[p[1]])]
+                todo = [p for p in near if (cur[p[0]] != old[p[0]] or cur[p[1]] != old[p[1]])
+                        and collide.signed_distance(cur[p[0]], cur[p[1]], hl, hw, r_t) < 0.0
+                        and collide.signed_distance(old[p[0]], old[p[1]], hl, hw, r_t) >= 0.0]
             index = {i: n for n, i in enumerate(ids)}
             for x in stopped:
                 px, py, th = cur[x]
@@ -525,8 +540,9 @@ class World:
                     X = states[index[x]]
                     X[0], X[1], X[2], X[3], X[4], X[5], X[6] = px, 0.0, py, 0.0, th, 0.0, 0.0
             new = cur
-            # only pairs with a stopped body moved: the others keep their distance
-            for p in near:
+            # only pairs with a stopped body moved: the others keep their distance; and only
+            # the distances of pairs in contact are read below (whether they stay in contact)
+            for p in self.in_contact.intersection(near):
                 if p[0] in stopped or p[1] in stopped:
                     if close(p):
                         dist[p] = collide.signed_distance(new[p[0]], new[p[1]], hl, hw, r_t)
