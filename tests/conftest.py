@@ -48,6 +48,7 @@ def pytest_configure(config):
     opt = config.option
     if getattr(opt, "help", False) or getattr(opt, "collectonly", False) or getattr(opt, "version", False):
         return  # nothing runs
+    config.stash[_RUNS_BEFORE] = _runs_listing()
     from agent import kernels
 
     t0 = time.perf_counter()
@@ -62,6 +63,37 @@ def pytest_configure(config):
     if compiled:
         print(f"tests: compiled the estimator kernels in {time.perf_counter() - t0:.1f} s; later runs load them",
               file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------ the checkout stays clean
+
+
+RUNS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "runs")
+_RUNS_BEFORE = pytest.StashKey[dict]()
+
+
+def _runs_listing() -> dict[str, int]:
+    """The checkout's runs/ (where `hunt up` records by default): name -> mtime_ns."""
+    try:
+        return {e.name: e.stat().st_mtime_ns for e in os.scandir(RUNS_DIR)}
+    except FileNotFoundError:
+        return {}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    """Fail the session if tests wrote into the checkout's runs/: a test records into its own
+    tmp_path (three tests left a recording there on every run until session 16)."""
+    before = session.config.stash.get(_RUNS_BEFORE, None)
+    if before is None:  # an xdist worker, or nothing ran
+        return
+    after = _runs_listing()
+    touched = sorted(n for n, t in after.items() if before.get(n) != t)
+    if touched:
+        print(f"\ntests: the run wrote into the checkout's runs/: {', '.join(touched)} (a test must record "
+              "into its tmp_path; a `hunt up` of your own running in this checkout meanwhile writes there too)",
+              file=sys.stderr, flush=True)
+        if session.exitstatus == 0:
+            session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 # ------------------------------------------------------------------ xdist: grouping and order

@@ -243,6 +243,24 @@ def test_spawned_robots_never_start_inside_each_other(n):
     assert np.all(np.abs(first[:, 1] - cy) <= ini.spawn_half_extent[1])
 
 
+def test_robots_joining_a_running_hunt_never_start_inside_each_other():
+    """Joiners spawn in the join box (4 x 8 m, 9 m behind the target), which holds about three
+    cars 3 m apart: ten at one tick must find room around it, none inside another body."""
+    sc = load_scenario("hunt")
+    w = World(sc)
+    for i in range(4):
+        w.add_robot(i)
+    w.step({})
+    for i in range(4, 14):
+        w.add_robot(i)
+    n = len(w.robots)
+    p = np.array([w.robots[i][[0, 2, 4]] for i in range(n)])
+    iu, ju = np.triu_indices(n, 1)
+    assert np.hypot(p[ju, 0] - p[iu, 0], p[ju, 1] - p[iu, 1]).min() >= sc.initial.spawn_min_separation
+    assert collide.rect_rect_np(p[iu], p[ju], HL, HW).min() > 0.0
+    assert collide.rect_disc_np(p, w.target[0], w.target[2], R, HL, HW).min() > 0.0
+
+
 # ------------------------------------------------------------------------------ proximity
 
 
