@@ -11,8 +11,9 @@ with, one time in eight, a msgpack list of 100 000 integers (~300 KB):
 * access control on: with robot 1's own credentials, on robot 1's own keys
   (robot/1/{actuate,estimate,stats}, log/agent-1): a compromised robot.
 
-The flood: at the issue's rate (BASE_HZ = 1 500/s) from t = 20 s to t = 60 s, then at 10x
-that rate for the first 20 s of the evaluation window [60, 110] s (simulated seconds).
+The flood: at the issue's rate (BASE_HZ = 1 500/s) from t = 20 s to t = 60 s, then paced at
+10x that rate (at least 3x reached: MIN_FAST_SHARE) for the first 20 s of the evaluation window
+[60, 110] s (simulated seconds).
 What must hold (with the router's size and rate bounds of tools/limits.py on, as `hunt up`
 starts it): no robot but the flooding one is dropped, late commands < LATE_MAX of the
 robot-ticks, the encirclement error over the window < ENCIRCLE_MAX, the recorder's largest
@@ -62,7 +63,13 @@ POOL = 300  # garbage payloads per key, cycled
 LATE_MAX = 0.001  # late commands / robot-ticks
 ENCIRCLE_MAX = 0.1  # encirclement error over the window
 LAG_MAX_S = 2.0  # the recorder's largest receive -> written lag
-MIN_RATE_SHARE = 0.5  # each phase must reach at least this share of its target rate
+MIN_RATE_SHARE = 0.5  # the base phase must reach at least this share of its target rate
+# the fast phase is paced at 10x but runs as fast as the machine lets it: one payload in
+# BIG_EVERY is ~300 KB (at 15 000/s, ~560 MB/s of garbage through the router) beside a lockstep
+# run that fills both cores. CI on a slow day (session 17): 7 979/s with the ACL on, 5 609/s with
+# it off (the garbage then reaches the world and the agents, who decode it). It must be at
+# least 3x the rate, a flood that no router bound may let through.
+MIN_FAST_SHARE = 0.3
 RUN_TIMEOUT_S = 240.0  # s wall, the flooded run
 EXIT_TIMEOUT_S = 30.0
 REPORT_TIMEOUT_S = 60.0
@@ -211,7 +218,7 @@ def test_a_flood_at_1x_and_10x_does_not_empty_the_swarm(procs, run_name, tmp_pat
               f"router: {cuts}")
     assert flooder.errors == 0
     assert flooder.rate("base") >= MIN_RATE_SHARE * BASE_HZ, flooder.rate("base")
-    assert flooder.rate("fast") >= MIN_RATE_SHARE * BASE_HZ * FAST_FACTOR, flooder.rate("fast")
+    assert flooder.rate("fast") >= MIN_FAST_SHARE * BASE_HZ * FAST_FACTOR, flooder.rate("fast")
     assert flooder.sent["base"] > 0 and flooder.sent["fast"] > 0
     assert set(dropped) <= ({1} if acl else set()), f"robots dropped: {dropped}\n{world.stderr()[-3000:]}"
     assert late < LATE_MAX * robot_ticks, f"{late} late commands of {robot_ticks} robot-ticks"
