@@ -225,7 +225,7 @@ def test_a_pair_that_overlaps_already_is_left_as_it_is():
 def test_spawned_robots_never_start_inside_each_other(n):
     """The spawn rule's default box holds about a dozen robots 3 m apart; a crowd's later
     robots find room in a wider box (before session 17 they took their 200th draw wherever it
-    fell: 17 overlapping pairs at t = 0 in the 32-robot hunt, the deepest 1.2 m)."""
+    fell: 17 overlapping pairs at t = 0 in the 32-robot hunt, the deepest 1.1 m)."""
     sc = load_scenario("hunt", robots=n)
     w = World(sc)
     for i in range(n):
@@ -259,6 +259,20 @@ def test_robots_joining_a_running_hunt_never_start_inside_each_other():
     assert np.hypot(p[ju, 0] - p[iu, 0], p[ju, 1] - p[iu, 1]).min() >= sc.initial.spawn_min_separation
     assert collide.rect_rect_np(p[iu], p[ju], HL, HW).min() > 0.0
     assert collide.rect_disc_np(p, w.target[0], w.target[2], R, HL, HW).min() > 0.0
+
+
+def test_a_spawn_box_around_the_target_keeps_the_robots_off_it():
+    """A spawn box centred on the target (6 x 6 m, eight robots): every robot starts at least
+    spawn_min_separation from the target's centre, none on its disc (the rule checked only
+    the robots until session 17; a widened box may reach the target too)."""
+    sc = load_scenario("hunt", robots=8, sets=["initial.spawn_center=[0.0, 0.0]", "initial.spawn_half_extent=[3.0, 3.0]"])
+    w = World(sc)
+    for i in range(8):
+        w.add_robot(i)
+    p = np.array([w.robots[i][[0, 2, 4]] for i in range(8)])
+    tx, ty = w.target[0], w.target[2]
+    assert np.hypot(p[:, 0] - tx, p[:, 1] - ty).min() >= sc.initial.spawn_min_separation
+    assert collide.rect_disc_np(p, tx, ty, R, HL, HW).min() > 0.0
 
 
 # ------------------------------------------------------------------------------ proximity

@@ -38,7 +38,7 @@ RADIO_NUMPY_MIN_PAIRS = 42  # (receiver, sender) pairs from which World.radio wo
 PROXIMITY_NUMPY_MIN_ROBOTS = 8  # robots from which World._proximity finds its pairs in numpy
 SPAWN_TRIES = 200  # spawn rule: draws in one box before it widens
 SPAWN_WIDEN = 1.25  # spawn rule: the box's growth when SPAWN_TRIES draws found no free spot
-SPAWN_MAX_WIDENINGS = 40  # spawn rule: then it gives up (1.25^40 ~ 7500 times the box)
+SPAWN_MAX_WIDENINGS = 40  # spawn rule: boxes it tries before it gives up (the last ~1.25^39 ~ 6000x the first)
 
 
 def generator(seed: int, *key: int) -> np.random.Generator:
@@ -85,7 +85,9 @@ class World:
         Spawn rule: uniform in a box of half extents spawn_half_extent around
         target + spawn_center, heading U(-spread, spread) (0 = +x), v = 0, Phi = 0,
         at least spawn_min_separation, and at least a car's bounding diameter 2 hypot(d, w/2)
-        so that no two footprints overlap, from every present robot (rejection sampling; after
+        so that no two footprints overlap, from every present robot, and as far from the target
+        (at least hypot(d, w/2) + its radius, so no footprint overlaps its disc; the default boxes
+        lie 7 m and more from it) (rejection sampling; after
         SPAWN_TRIES draws without a free spot the box grows by SPAWN_WIDEN: the default box
         holds about a dozen robots 3 m apart, and until issue 15's session 17 a crowd's later
         robots took their 200th draw wherever it fell, inside another car). A robot that joins
@@ -107,11 +109,13 @@ class World:
         cy = self.target[2] + center[1]
         others = [s[[0, 2]] for s in self.robots.values()]
         sep = max(ini.spawn_min_separation, 2.0 * self.rc)  # no two spawned footprints overlap
+        sep_t = max(ini.spawn_min_separation, self.rc + self.r_t)  # nor one the target's disc
+        tx, ty = self.target[0], self.target[2]
         hx, hy = half
         for attempt in range(1, SPAWN_TRIES * SPAWN_MAX_WIDENINGS + 1):
             x = cx + rng.uniform(-hx, hx)
             y = cy + rng.uniform(-hy, hy)
-            if all(math.hypot(x - o[0], y - o[1]) >= sep for o in others):
+            if math.hypot(x - tx, y - ty) >= sep_t and all(math.hypot(x - o[0], y - o[1]) >= sep for o in others):
                 break
             if attempt % SPAWN_TRIES == 0:  # the box is full: widen it
                 hx, hy = max(hx * SPAWN_WIDEN, sep), max(hy * SPAWN_WIDEN, sep)
