@@ -83,16 +83,14 @@ class World:
         """Initial state of `robot`: from [initial].robots if listed, else the spawn rule.
 
         Spawn rule: uniform in a box of half extents spawn_half_extent around
-        target + spawn_center, heading U(-spread, spread) (0 = +x), v = 0, Phi = 0,
-        at least spawn_min_separation, and at least a car's bounding diameter 2 hypot(d, w/2)
-        so that no two footprints overlap, from every present robot, and as far from the target
-        (at least hypot(d, w/2) + its radius, so no footprint overlaps its disc; the default boxes
-        lie 7 m and more from it) (rejection sampling; after
-        SPAWN_TRIES draws without a free spot the box grows by SPAWN_WIDEN: the default box
-        holds about a dozen robots 3 m apart, and until issue 15's session 17 a crowd's later
-        robots took their 200th draw wherever it fell, inside another car). A robot that joins
-        after t = 0 uses join_spawn_center / join_spawn_half_extent where set (nearer the
-        target: the group it joins is already there).
+        target + spawn_center, heading U(-spread, spread) (0 = +x), v = 0, Phi = 0. A draw is
+        kept when its centre lies at least max(spawn_min_separation, 2 hypot(d, w/2)) from every
+        present robot and max(spawn_min_separation, hypot(d, w/2) + target radius) from the
+        target, so no spawned footprint overlaps another body; after SPAWN_TRIES draws without
+        room the box grows by SPAWN_WIDEN (the default box holds about a dozen robots 3 m apart;
+        until session 17 a crowd's later robots kept their 200th draw wherever it fell, inside
+        another car). A robot that joins after t = 0 uses join_spawn_center /
+        join_spawn_half_extent where set (nearer the target: the group it joins is already there).
         """
         ini = self.sc.initial
         rp = self.sc.robot
@@ -121,7 +119,7 @@ class World:
                 hx, hy = max(hx * SPAWN_WIDEN, sep), max(hy * SPAWN_WIDEN, sep)
         else:
             raise ValueError(f"robot {robot}: no spawn spot {sep:g} m from the {len(others)} robots present "
-                             f"in {SPAWN_TRIES * SPAWN_MAX_WIDENINGS} draws")
+                             f"and {sep_t:g} m from the target in {SPAWN_TRIES * SPAWN_MAX_WIDENINGS} draws")
         th = math.radians(rng.uniform(-ini.spawn_heading_spread_deg, ini.spawn_heading_spread_deg))
         return np.array([x, 0.0, y, 0.0, th, 0.0, 0.0, 0.0])
 
