@@ -644,6 +644,50 @@ def test_default_recording_path_and_no_record():
     assert re.fullmatch(r"runs/\d{8}-\d{6}-hunt(-\d+)?\.mcap", path), path
 
 
+SLOW_HANDLER_S = 0.12  # s, a signal handler that outlasts the recorder's 50 ms poll
+STOP_WITHIN_S = 1.0  # s wall, from the signal to the end of the recorder's main loop
+RESCUE_AFTER_S = 5.0  # s wall: the test puts an item itself, else a hang would hang the suite
+
+
+def test_a_signal_during_the_recorders_wait_stops_it(tmp_path):
+    """CPython 3.11's SimpleQueue.get(timeout) blocks for good when a signal handler returns
+    after the timeout has passed (the timeout it recomputes is negative, i.e. "forever"): the
+    recorder then sat in its inbox after SIGTERM and `hunt up` waited for it (1 test in ~50 in
+    CI, session 17). A handler slower than the poll makes that race certain: the stop must
+    still end the main loop within STOP_WITHIN_S (with `stop.set()` alone it waits for the
+    rescue, RESCUE_AFTER_S)."""
+    from tools.recorder import WAKE_ITEM, Recorder
+
+    rec = Recorder(str(tmp_path / "r.mcap"), "r", "tcp/127.0.0.1:1", None, None)
+    rec.open_file()
+    fired: list[float] = []
+
+    def slow_stop(signum, frame):
+        time.sleep(SLOW_HANDLER_S)
+        fired.append(time.monotonic())
+        rec.request_stop()
+
+    rescued = threading.Event()
+
+    def rescue():
+        if not rescued.wait(RESCUE_AFTER_S):
+            rec.inbox.put(WAKE_ITEM)
+
+    old = signal.signal(signal.SIGALRM, slow_stop)
+    threading.Thread(target=rescue, daemon=True).start()
+    try:
+        signal.setitimer(signal.ITIMER_REAL, 0.2)
+        rec._loop()
+        ended = time.monotonic()
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, old)
+        rescued.set()
+        rec.writer.finish({})
+    assert fired, "the alarm never fired"
+    assert ended - fired[0] < STOP_WITHIN_S, f"the loop ended {ended - fired[0]:.2f} s after the stop"
+
+
 # ------------------------------------------------------------------ a recorded lockstep run
 
 

@@ -61,7 +61,12 @@ MAX_QUEUE = 10_000  # messages waiting to be written, at most (the lag it allows
 MAX_QUEUE_BYTES = 32 << 20  # and their payload bytes, at most
 MAX_AGE_S = 1.0  # s: a message that waited longer is shed instead of written (but truth, clock)
 SCHEMA_META = {"schema_version": str(P.SCHEMA_VERSION)}
-_DATA, _ALIVE = 0, 1
+_DATA, _ALIVE, _WAKE = 0, 1, 2
+# SimpleQueue.get(timeout) of CPython 3.11 can block for good when a signal lands in its wait
+# (the timeout it recomputes goes negative, i.e. "forever"): measured, a 50 ms poll hung after
+# 265 polls under a stream of signals, and `hunt up` waited for its recorder after Ctrl-C.
+# A stop therefore also puts this item (put is reentrant: safe in a signal handler).
+WAKE_ITEM = (_WAKE, 0, "", b"")
 
 
 def key_recorder_alive(run: str) -> str:
@@ -112,6 +117,12 @@ class Recorder:
             "log": P.key_log(run, ""),
         }
         self._vital = {self._keys["truth"], self._keys["clock"]}
+
+    def request_stop(self) -> None:
+        """Stop recording (SIGTERM / SIGINT; safe in a signal handler): the main loop ends, the
+        backlog is written and the file finished. The wake item ends a wait in the inbox."""
+        self.stop.set()
+        self.inbox.put(WAKE_ITEM)
 
     # ------------------------------------------------------------ callbacks (zenoh threads)
     def _on_sample(self, sample) -> None:
@@ -198,6 +209,8 @@ class Recorder:
         """Write one inbox item: (_DATA, receive ns, key, payload) or (_ALIVE, ns, key, (alive,
         lost_router)): lost_router = the token vanished with the router, not with its owner."""
         kind, log_ns, key, payload = item
+        if kind == _WAKE:  # request_stop's: nothing to write
+            return
         lag_ns = time.time_ns() - log_ns
         if kind == _DATA:
             stale = lag_ns > self.max_age_ns and key not in self._vital
@@ -395,7 +408,7 @@ def main(args, scenario: Scenario | None) -> int:
                    live=live)
 
     def _stop(signum, frame):
-        rec.stop.set()
+        rec.request_stop()
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)
