@@ -333,6 +333,25 @@ def test_forked_agents_equal_agents_started_as_new_interpreters(tmp_path, run_na
         assert a[key].tobytes() == b[key].tobytes(), key
 
 
+LONG_TMPDIR_CHARS = 110  # a temporary folder whose socket paths exceed AF_UNIX's ~107 bytes
+
+
+@pytest.mark.slow
+def test_a_temporary_folder_too_long_for_the_agent_servers_socket_is_one_line(tmp_path, run_name):
+    """The agent server's socket lives in a fresh folder under TMPDIR; with a long TMPDIR its
+    path is too long for AF_UNIX and `hunt up` died with a traceback (CI, session 17: a
+    test's tmp_path under pytest-142). Now one line says so and the agents start as their own
+    interpreters: the run ends normally."""
+    tmp = tmp_path / ("t" * (LONG_TMPDIR_CHARS - len(str(tmp_path)) - 1))
+    tmp.mkdir()
+    r = hunt("up", "hunt", "--duration", "2", "--no-record", "--run", run_name,
+             env={**os.environ, "TMPDIR": str(tmp)}, timeout_s=180.0)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "Traceback" not in r.stderr, r.stderr[-3000:]
+    lines = [ln for ln in r.stderr.splitlines() if "the agent server could not start" in ln]
+    assert len(lines) == 1 and str(tmp) in lines[0], r.stderr[-3000:]
+
+
 @pytest.mark.slow
 def test_a_run_that_lost_every_robot_exits_non_zero_and_says_so(procs, run_name):
     up = procs.start("up", "up", "hunt", "--run", run_name, "--duration", "12", "--clock", "realtime",

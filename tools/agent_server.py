@@ -28,6 +28,7 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 
 PRELOAD = "tools._agent_preload"
 # OpenBLAS starts a thread of its own at import, and fork() copies only the calling thread:
@@ -126,6 +127,9 @@ class AgentServer:
         self.drop_env = tuple(drop_env)  # the launcher's credentials never reach an agent
 
     def start(self) -> None:
+        """Start the server; if it cannot start (its socket lives in a fresh folder under
+        TMPDIR, and an AF_UNIX path holds at most ~107 bytes), say so and fall back to one
+        interpreter per agent (`enabled` becomes False: a slower start, the same run)."""
         if not self.enabled:
             return
         from multiprocessing import forkserver
@@ -134,6 +138,14 @@ class AgentServer:
         os.environ.update(SERVER_ENV)
         try:
             forkserver.ensure_running()
+        except OSError as exc:
+            self.enabled = False
+            from multiprocessing import resource_tracker
+
+            resource_tracker._resource_tracker._stop()  # started first by ensure_running: end it
+            print(f"hunt up: the agent server could not start ({exc}; the temporary folder is "
+                  f"{tempfile.gettempdir()}): each agent starts its own interpreter (a slower start-up)",
+                  file=sys.stderr, flush=True)
         finally:
             for k, v in saved.items():
                 if v is None:
@@ -144,6 +156,8 @@ class AgentServer:
     def wait_ready(self) -> None:
         """Until the server has imported and prepared everything (a fork of it that does
         nothing has come and gone), so the agents spawned after this start at once."""
+        if not self.enabled:
+            return
         proc = self.ctx.Process(target=_noop, daemon=True)
         proc.start()
         proc.join()
