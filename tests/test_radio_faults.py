@@ -107,9 +107,10 @@ MEDIUM_TOL = 1e-12  # relative: the numpy medium and the packet-by-packet one di
 ], ids=["clean", "loss-range-partition-delay"])
 def test_the_numpy_medium_delivers_what_the_packet_by_packet_one_does(monkeypatch, radio):
     """8 robots (56 pairs: World.radio's numpy path) against the same world sent packet by
-    packet (RADIO_NUMPY_MIN_PAIRS out of reach), 20 ticks of a spread-out crowd: the same
-    packets to the same receivers in the same order, the same counts of faults, the same
-    generators' states after, the values to an ulp."""
+    packet (RADIO_NUMPY_MIN_PAIRS out of reach), 20 ticks of a spread-out crowd, robot 3's
+    radio silent on odd ticks (it hears all seven, nobody hears it: a receiver that is not a
+    sender): the same packets to the same receivers in the same order, the same counts of
+    faults, the same generators' states after, the values to an ulp."""
     import world.core as core
 
     default = core.RADIO_NUMPY_MIN_PAIRS
@@ -126,10 +127,14 @@ def test_the_numpy_medium_delivers_what_the_packet_by_packet_one_does(monkeypatc
             monkeypatch.setattr(core, "RADIO_NUMPY_MIN_PAIRS", default if n == 0 else 10**9)
             senses = w.sense()
             got[n].append({i: s.receptions for i, s in senses.items()})
-            w.radio([Radio(robot=i, k=k, theta=0.1 * i, v=0.2, phi=-0.1, tau=(0.3, -0.4)) for i in w.ids()])
+            w.radio([Radio(robot=i, k=k, theta=0.1 * i, v=0.2, phi=-0.1, tau=(0.3, -0.4)) for i in w.ids()
+                     if not (k % 2 and i == 3)])
             w.step({})
     a, b = worlds
     assert sum(len(r) for tick in got[0] for r in tick.values()) > 0
+    if not radio:  # robot 3 silent on tick 1: nobody has its packet in sense 2, it has all 7
+        assert all(3 not in r.senders() for i, r in got[0][2].items() if i != 3)
+        assert list(got[0][2][3].senders()) == [0, 1, 2, 4, 5, 6, 7]
     for ta, tb in zip(*got):
         for i in ta:
             assert ta[i].senders() == tb[i].senders()

@@ -16,6 +16,7 @@ sensor noise stream of no robot.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -36,6 +37,26 @@ KEY_RADIO = 3  # radio faults: packet-loss draws, per receiver
 KEY_PROXIMITY = 4  # proximity sensor noise, per robot (its own stream: no other draw moves)
 RADIO_NUMPY_MIN_PAIRS = 42  # (receiver, sender) pairs from which World.radio works in numpy (7 robots)
 PROXIMITY_NUMPY_MIN_ROBOTS = 8  # robots from which World._proximity finds its pairs in numpy
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs_upper(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """np.triu_indices(n, 1), read-only: ~80 us a call at n = 32, the same every tick."""
+    a, b = np.triu_indices(n, 1)
+    a.flags.writeable = b.flags.writeable = False
+    return a, b
+
+
+@functools.lru_cache(maxsize=64)
+def _others(m: int) -> tuple[np.ndarray, ...]:
+    """For m senders in order: the indices of every sender (a receiver that is not one of
+    them), then for n = 0..m-1 those of every sender but the n-th, read-only (World.radio:
+    ~2.4 us a receiver, the same every tick while the senders are)."""
+    everyone = np.arange(m)
+    rows = [everyone] + [np.concatenate([everyone[:n], everyone[n + 1:]]) for n in range(m)]
+    for r in rows:
+        r.flags.writeable = False
+    return tuple(rows)
 SPAWN_TRIES = 200  # spawn rule: draws in one box before it widens
 SPAWN_WIDEN = 1.25  # spawn rule: the box's growth when SPAWN_TRIES draws found no free spot
 SPAWN_MAX_WIDENINGS = 40  # spawn rule: boxes it tries before it gives up (the last ~1.25^39 ~ 6000x the first)
@@ -218,13 +239,12 @@ class World:
                 if dc - r_t <= R:
                     seen.setdefault(ids[a], []).append((max(dc - r_t, 0.0), math.atan2(dy, dx)))
         out = {}
+        s_r, s_psi = s.sigma_prox_R, s.sigma_prox_psi
         for i in sorted(seen):
             ret = sorted(seen[i])
             w = self.rng_prox[i].standard_normal(2 * len(ret)).tolist()
-            out[i] = tuple(
-                (max(0.0, rho + s.sigma_prox_R * w[2 * k]), psi + s.sigma_prox_psi * w[2 * k + 1])
-                for k, (rho, psi) in enumerate(ret)
-            )
+            out[i] = tuple([(max(0.0, rho + s_r * w_r), psi + s_psi * w_psi)
+                            for (rho, psi), w_r, w_psi in zip(ret, w[0::2], w[1::2])])
         return out
 
     def _proximity_pairs(self, ids, states, R) -> dict[int, list[tuple[float, float]]]:
@@ -260,7 +280,7 @@ class World:
         x, y = X[:, 0], X[:, 2]
         c = np.array([math.cos(th) for th in X[:, 4].tolist()])
         sn = np.array([math.sin(th) for th in X[:, 4].tolist()])
-        a_idx, b_idx = np.triu_indices(n, 1)
+        a_idx, b_idx = _pairs_upper(n)
         near = (np.abs(x[b_idx] - x[a_idx]) <= reach) & (np.abs(y[b_idx] - y[a_idx]) <= reach)
         a_idx, b_idx = a_idx[near], b_idx[near]
         if not len(a_idx):
@@ -304,12 +324,11 @@ class World:
         cuts = [(set(a), set(b)) for t0, t1, a, b in f.partitions if t0 <= self.t < t1]
         faulty = f.loss > 0.0 or f.max_range_m is not None or bool(cuts)
         nw = sensors.RECEPTION_NORMALS
-        everyone = np.arange(m)
-        others = everyone[:-1]
+        others = _others(m)  # [every sender, every sender but the 0th, but the 1st, ...]
         receivers, heard, draws = [], [], []
         for i in ids:
             n = at.get(i)
-            idx = everyone if n is None else others + (others >= n)  # every sender but i
+            idx = others[0 if n is None else n + 1]  # every sender but i
             if not len(idx):
                 continue
             receivers.append(i)
