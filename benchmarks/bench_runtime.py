@@ -1,11 +1,14 @@
 """Runtime benchmarks of issue 3, each as a ratio against a baseline measured in the same run.
 
-    python3 -m benchmarks.bench_runtime [--quick] [--sizes 4,8,...] [--parts lockstep,floor,realtime] [--json FILE]
+    python3 -m benchmarks.bench_runtime [--quick] [--sizes 4,8,...] [--parts lockstep,floor,realtime]
+                                        [--pairs R] [--json FILE]
 
 1. lockstep 4-robot 120 s hunt over Zenoh (`hunt up`) vs the in-process run (`tools.sim`):
    real-time factor and wall-time ratio;
 2. lockstep ticks/s for N = 4, 8, 16, 32, 48 robots vs the transport floor (echo agents, no math,
-   benchmarks.echo_floor) with the same N;
+   benchmarks.echo_floor) with the same N; with --pairs R, R floor/lockstep pairs per N, run
+   alternately, each pair's ratio and their median (this host's speed drifts by a quarter
+   within minutes: a pair measured back to back shares its minute);
 3. realtime clock at 20 Hz for N = 4, 8, 16, 32, 48: fraction of late commands and control-loop
    latency p50/p99 (world sends sense -> receives actuate);
 4. (`--parts cpu`, not in the default set) CPU per tick of every process of a lockstep and a
@@ -53,10 +56,20 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="shorter runs (for a smoke test)")
     ap.add_argument("--sizes", default="4,8,16,32,48", help="robot counts (default: 4,8,16,32,48)")
     ap.add_argument("--json", metavar="FILE", help="also write the results as JSON")
+    ap.add_argument("--pairs", type=int, default=1, metavar="R",
+                    help="floor part: R floor/lockstep pairs per robot count, alternating; the ratio "
+                         "is their median (default: 1)")
     ap.add_argument("--parts", default="lockstep,floor,realtime",
                     help="which to run, comma-separated (default: lockstep,floor,realtime; also: cpu)")
     args = ap.parse_args(argv)
-    sizes = [int(x) for x in args.sizes.split(",")]
+    if args.pairs < 1:
+        ap.error(f"--pairs must be >= 1 (got {args.pairs})")
+    try:
+        sizes = [int(x) for x in args.sizes.split(",")]
+    except ValueError:
+        ap.error(f"--sizes: expected robot counts separated by commas, e.g. 4,32 (got {args.sizes!r})")
+    if any(n < 1 for n in sizes):
+        ap.error(f"--sizes: every robot count must be >= 1 (got {args.sizes!r})")
     parts = set(args.parts.split(","))
     known = {"lockstep", "floor", "realtime", "cpu"}
     if not parts <= known:
@@ -67,7 +80,7 @@ def main(argv=None) -> int:
     if "lockstep" in parts:
         lockstep_vs_inprocess(res, dur)
     if "floor" in parts:
-        vs_floor(res, sizes, args.quick)
+        vs_floor(res, sizes, args.quick, args.pairs)
     if "realtime" in parts:
         realtime(res, sizes, args.quick)
     if "cpu" in parts:
@@ -95,22 +108,29 @@ def lockstep_vs_inprocess(res: dict, dur: float) -> None:
     print(json.dumps(res["lockstep_vs_inprocess"]), file=sys.stderr)
 
 
-def vs_floor(res: dict, sizes: list[int], quick: bool) -> None:
-    """2. ticks/s vs the echo floor."""
+def vs_floor(res: dict, sizes: list[int], quick: bool, pairs: int = 1) -> None:
+    """2. ticks/s vs the echo floor: `pairs` floor/lockstep pairs per size, each pair back to
+    back; the row's ratio is the median of the pairs' ratios (with one pair: that pair's)."""
     from benchmarks.echo_floor import measure
 
     floor_rows = []
     for n in sizes:
         ticks = 1000 if quick else 2000
-        fl = measure(n, ticks)
         d = 10.0 if quick else 30.0
-        r = hunt_up(n, d, "lockstep")
-        tps = (round(d / 0.05) + 1) / r["wall_s"]
-        row = {"robots": n, "floor_ticks_per_s": fl["ticks_per_s"], "floor_p50_ms": fl["p50_ms"],
-               "floor_p99_ms": fl["p99_ms"], "runtime_ticks_per_s": tps, "ratio": tps / fl["ticks_per_s"],
-               "runtime_latency_ms": r["messages"]["latency_ms"]}
+        runs = []
+        for _ in range(pairs):
+            fl = measure(n, ticks)
+            r = hunt_up(n, d, "lockstep")
+            tps = (round(d / 0.05) + 1) / r["wall_s"]
+            runs.append({"floor_ticks_per_s": fl["ticks_per_s"], "floor_p50_ms": fl["p50_ms"],
+                         "floor_p99_ms": fl["p99_ms"], "runtime_ticks_per_s": tps,
+                         "ratio": tps / fl["ticks_per_s"], "runtime_latency_ms": r["messages"]["latency_ms"]})
+            print(json.dumps({"robots": n, **runs[-1]}), file=sys.stderr)
+        mid = sorted(runs, key=lambda x: x["ratio"])[(len(runs) - 1) // 2]  # the lower median
+        row = {"robots": n, **mid}
+        if pairs > 1:
+            row["pairs"] = [round(x["ratio"], 4) for x in runs]
         floor_rows.append(row)
-        print(json.dumps(row), file=sys.stderr)
     res["lockstep_vs_floor"] = floor_rows
 
 
