@@ -311,6 +311,28 @@ def test_load_scenario_flags_are_validated():
         load_scenario("hunt", duration=0.0)
 
 
+CAR_L, CAR_W = 2.0, 1.0  # the default footprint (2 d x robot.width_m)
+
+
+def test_listed_poses_whose_bodies_overlap_at_t0_are_a_scenario_error():
+    """[initial].robots that start inside each other or inside the target's disc: the stop
+    response has no pose of first touch for them. One line names the pair and the depth."""
+    side = ["initial.robots=[[-15, 0, 0, 0, 0], [-15, 0.8, 0, 0, 0]]"]  # side by side, 0.2 m deep
+    with pytest.raises(ScenarioError, match=r"initial\.robots\[1\] at \(-15, 0\.8\) overlaps "
+                       r"initial\.robots\[0\] by 0\.2 m at t = 0.*contact\.response = \"none\""):
+        load_scenario("follow", sets=side, robots=2)
+    # a car over the target's centre (0.5 m from the car's sides, disc radius 0.5): 1 m deep
+    with pytest.raises(ScenarioError, match=r"initial\.robots\[0\] at \(-0\.2, 0\) overlaps the target by 1 m"):
+        load_scenario("follow", sets=["initial.robots=[[-0.2, 0, 0, 0, 0]]"])
+    # turned by 90 degrees: 1.2 m deep along the long axes, 1 m across (the depth is the least)
+    with pytest.raises(ScenarioError, match=r"overlaps initial\.robots\[0\] by 1 m"):
+        load_scenario("follow", sets=["initial.robots=[[-15, 0, 90, 0, 0], [-15, 0.8, 90, 0, 0]]"], robots=2)
+    # touching is not overlapping; the paper's point robots (no response) may overlap
+    touching = [f"initial.robots=[[-15, 0, 0, 0, 0], [-15, {CAR_W}, 0, 0, 0], [{-15 + CAR_L}, 0, 0, 0, 0]]"]
+    assert len(load_scenario("follow", sets=touching, robots=3).initial.robots) == 3
+    assert load_scenario("follow", sets=[*side, "contact.response=none"], robots=2).contact.response == "none"
+
+
 def test_follow_with_more_robots_keeps_its_one_pose():
     s = load_scenario("follow", robots=3)
     assert s.run.robots == 3 and len(s.initial.robots) == 1

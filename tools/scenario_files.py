@@ -273,7 +273,37 @@ def load_scenario(
     for key, value in flags.items():
         if value is not None:
             run[key] = value
-    return scenario_from_dict(d, name=name)
+    sc = scenario_from_dict(d, name=name)
+    check_initial_bodies(sc)
+    return sc
+
+
+def check_initial_bodies(sc: Scenario) -> None:
+    """With a contact response (contact.response = "stop"), no two footprints of
+    [initial].robots and the target's disc may overlap at t = 0: the response stops bodies
+    where they first touch, and a pair that starts inside each other has no such pose (the
+    world leaves it to pass through). Raises ScenarioError naming the pair and the depth.
+    The spawn rule never overlaps (world.core.World.spawn_state); this is for listed poses."""
+    if sc.contact.response == "none":
+        return
+    import math
+
+    from world import collide
+
+    hl, hw, r = sc.robot.d, 0.5 * sc.robot.width_m, sc.target.radius_m
+    ini = sc.initial
+    bodies = [(f"initial.robots[{i}]", (p[0], p[1], math.radians(p[2]))) for i, p in enumerate(ini.robots)]
+    target = ("the target", (ini.target[0], ini.target[2], None))
+    for n, (name_a, pa) in enumerate(bodies):
+        for name_b, pb in [target, *bodies[:n]]:
+            gap = collide.signed_distance(pa, pb, hl, hw, r)
+            if gap < 0.0:
+                raise ScenarioError(
+                    f"{name_a} at ({pa[0]:g}, {pa[1]:g}) overlaps {name_b} by {-gap:.3g} m at t = 0: the "
+                    f"contact response (contact.response = \"{sc.contact.response}\") cannot part bodies "
+                    "that start inside each other; move them apart (a car is "
+                    f"{2 * hl:g} x {2 * hw:g} m, the target a disc of radius {r:g} m), or set "
+                    "contact.response = \"none\"")
 
 
 def _main(argv: Sequence[str] | None = None) -> int:
