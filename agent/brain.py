@@ -87,7 +87,11 @@ class Brain:
         x_dd, y_dd, _, _ = model._rates_a(a, cp, v, tau1, tau2, rp.m, rp.d)
         return (v * a[0], v * a[1]), (x_dd, y_dd)  # Eqs 4-5: v (a1, a2)
 
-    def step(self, sense: Sense) -> tuple[Actuate, Radio, Estimate]:
+    def step(self, sense: Sense, radio: bool = True) -> tuple[Actuate, Radio | None, Estimate]:
+        """One tick: (Actuate, Radio, Estimate) for `sense`. radio=False leaves the Radio out
+        (None in its place): a robot over zenoh sends its broadcast inside the Actuate
+        (Actuate.radio, the same floats), and building the message it does not send costs
+        ~4 us a tick (issue 15)."""
         sc = self.sc
         c, rp, tp = sc.control, sc.robot, sc.target
         vel_prev, acc_prev = self._own_motion_prev(sense)
@@ -122,7 +126,7 @@ class Brain:
 
             if self.target.x is None:
                 if not have_z:
-                    return self._idle(sense)
+                    return self._idle(sense, radio)
                 self.target.initialize(z, own_vel)
             x_it = self.target.x.tolist()
             bank_x = self.bank.x.tolist()
@@ -162,7 +166,7 @@ class Brain:
             u1, u2 = 0.0, 0.0
         self.last_info = info
         self.prev = sense
-        return self._messages(sense, (u1, u2), x_it, rel_pos, F_hat)
+        return self._messages(sense, (u1, u2), x_it, rel_pos, F_hat, radio)
 
     def _group_R_R(self, t_prev: float) -> float:
         """R_R for the group as this robot sees it: itself, the filters it holds and the
@@ -205,30 +209,32 @@ class Brain:
         target.x, target.P, target.nis = tx, tP, o[5]
         F_hat = (o[3], o[4])
         self.F_hat = np.array(F_hat)
-        return tx.tolist(), tuple(map(tuple, bx[:, 0:3:2].tolist())), F_hat, (o[0], o[1]), o[2] > 0.0
+        # the teammates' (x_ij, y_ij) as pairs: zip of the two columns (~3x cheaper than
+        # tuple(map(tuple, ...)) of the (M, 2) slice's rows, the same floats)
+        return tx.tolist(), tuple(zip(bx[:, 0].tolist(), bx[:, 2].tolist())), F_hat, (o[0], o[1]), o[2] > 0.0
 
-    def _idle(self, sense: Sense):
+    def _idle(self, sense: Sense, radio: bool = True):
         self.prev = sense
-        return self._messages(sense, (0.0, 0.0))
+        return self._messages(sense, (0.0, 0.0), radio=radio)
 
-    def _messages(self, sense: Sense, u: tuple[float, float], x_it=None, rel_pos=None, F_hat=None):
-        """Actuate, Radio, Estimate for tick k; x_it, rel_pos, F_hat: self.target.x as a
-        list, the teammates' (x_ij, y_ij) as a tuple of pairs, self.F_hat as a list, if the
-        caller has them."""
+    def _messages(self, sense: Sense, u: tuple[float, float], x_it=None, rel_pos=None, F_hat=None,
+                  radio: bool = True):
+        """Actuate, Radio (None with radio=False), Estimate for tick k; x_it, rel_pos, F_hat:
+        self.target.x as a list, the teammates' (x_ij, y_ij) as a tuple of pairs, self.F_hat
+        as a list, if the caller has them."""
         # model.actuator_step (Eqs 37-39) for the two channels, on floats
         rp, dt = self.sc.robot, self.dt
         tp, up = sense.tau_prev, sense.u_prev
         u1, u2 = float(u[0]), float(u[1])
-        tau = (
-            model._actuator_scalar(float(tp[0]), float(up[0]), u1, rp.tau1_max, dt, rp.rho),
-            model._actuator_scalar(float(tp[1]), float(up[1]), u2, rp.tau2_max, dt, rp.rho),
-        )
-        radio = Radio(robot=self.robot, k=sense.k, theta=sense.theta, v=sense.v, phi=sense.phi, tau=tau)
+        tau = model._actuator_pair(float(tp[0]), float(up[0]), u1, float(tp[1]), float(up[1]), u2, rp.tau1_max,
+                                   rp.tau2_max, dt, rp.rho)
+        radio = Radio(robot=self.robot, k=sense.k, theta=sense.theta, v=sense.v, phi=sense.phi, tau=tau) if radio else None
         act = Actuate(robot=self.robot, k=sense.k, u=(u1, u2), radio=(sense.theta, sense.v, sense.phi, tau[0], tau[1]))
         if x_it is None:
             x_it = self.target.x.tolist() if self.target.x is not None else [math.nan] * 4
         if rel_pos is None:
-            rel_pos = tuple(map(tuple, self.bank.x[:, 0:3:2].tolist()))
+            bx = self.bank.x
+            rel_pos = tuple(zip(bx[:, 0].tolist(), bx[:, 2].tolist()))
         if F_hat is None:
             F_hat = self.F_hat.tolist()
         est = Estimate(

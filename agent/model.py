@@ -316,3 +316,18 @@ def _clip_scalar(u: float, lim: float) -> float:
 def _actuator_scalar(tau_prev: float, u_prev: float, u_now: float, lim: float, dt: float, rho: float):
     """`actuator_step` (Eqs 37-39) for one channel on floats."""
     return _actuator_filter(tau_prev, _clip_scalar(u_prev, lim), _clip_scalar(u_now, lim), dt, rho)
+
+
+def _actuator_pair(t1: float, p1: float, u1: float, t2: float, p2: float, u2: float, lim1: float, lim2: float,
+                   dt: float, rho: float) -> tuple[float, float]:
+    """`_actuator_scalar` for both channels (tau1: t1, p1, u1 within lim1; tau2 within lim2) in
+    one call: the same operations in the same order, so the same floats (tests/test_model.py),
+    without the 8 Python calls of two _actuator_scalar (the world's step and the brain run it
+    for every robot every tick; issue 15)."""
+    e = math.exp(-dt / rho)
+    r2 = 2.0 * rho
+    s1 = -lim1 if p1 < -lim1 else (lim1 if p1 > lim1 else p1)  # _clip_scalar: NaN passes
+    n1 = -lim1 if u1 < -lim1 else (lim1 if u1 > lim1 else u1)
+    s2 = -lim2 if p2 < -lim2 else (lim2 if p2 > lim2 else p2)
+    n2 = -lim2 if u2 < -lim2 else (lim2 if u2 > lim2 else u2)
+    return t1 * e + (n1 + s1 * e) * dt / r2, t2 * e + (n2 + s2 * e) * dt / r2

@@ -260,7 +260,7 @@ class AgentNode:
             if stale is not None:
                 stale.seen(sense.k, stamp, receipt)
             try:
-                act, _, est = self.brain.step(sense)  # act carries the radio's broadcast
+                act, _, est = self.brain.step(sense, radio=False)  # act carries the radio's broadcast
             except (ArithmeticError, ValueError) as exc:  # decoded, yet poison for the filters
                 self.rejected += 1
                 self.brain_errors += 1

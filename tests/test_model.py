@@ -299,3 +299,20 @@ def test_actuator_step_response_closed_form():
             tau = model.actuator_step(tau, u, u, dt, p)
             closed = g * u + (tau1 - g * u) * e ** (k - 1)
             np.testing.assert_allclose(tau, closed, rtol=ACT_CLOSED_RTOL, atol=ACT_TOL)
+
+
+def test_actuator_pair_is_two_scalar_channels_bit_for_bit():
+    """model._actuator_pair (the world's step and the brain, both channels in one call) gives
+    the very floats of two model._actuator_scalar calls: inside, at and beyond both limits,
+    NaN and +-inf commands (NaN passes the clip as with np.clip), several dt and rho."""
+    rng = np.random.default_rng(7)
+    specials = [0.0, -0.0, 1.0, -1.0, 5.0, -5.0, 7.5, -7.5, math.nan, math.inf, -math.inf]
+    for dt, rho in ((DT, P.rho), (0.01, 0.3), (0.1, 0.05)):
+        for _ in range(400):
+            t1, t2 = rng.normal(0.0, 2.0, 2).tolist()
+            p1, u1, p2, u2 = [rng.choice(specials) if rng.random() < 0.3 else float(x)
+                              for x in rng.normal(0.0, 6.0, 4)]
+            got = model._actuator_pair(t1, p1, u1, t2, p2, u2, P.tau1_max, P.tau2_max, dt, rho)
+            want = (model._actuator_scalar(t1, p1, u1, P.tau1_max, dt, rho),
+                    model._actuator_scalar(t2, p2, u2, P.tau2_max, dt, rho))
+            assert np.array_equal(np.array(got), np.array(want), equal_nan=True), (t1, p1, u1, t2, p2, u2)

@@ -437,10 +437,7 @@ class World:
             u1, u2 = float(u[0]), float(u[1])
             (t1, t2), (p1, p2) = self.tau[i].tolist(), self.u_prev[i].tolist()
             # model.actuator_step (Eqs 37-39) on floats
-            tau = (
-                model._actuator_scalar(t1, p1, u1, rp.tau1_max, dt, rp.rho),
-                model._actuator_scalar(t2, p2, u2, rp.tau2_max, dt, rp.rho),
-            )
+            tau = model._actuator_pair(t1, p1, u1, t2, p2, u2, rp.tau1_max, rp.tau2_max, dt, rp.rho)
             taus.append(tau)
             self.tau[i] = np.array(tau)
             self.u_prev[i] = np.array([u1, u2])
