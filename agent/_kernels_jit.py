@@ -603,3 +603,141 @@ def brain_tick(bx, bP, raw, tx, tP, prox, inp, kon, Q, tphi, tB, tQ,
             ax, ay, hold = sx, sy, shold
     out[0], out[1], out[2], out[3], out[4], out[5] = ax, ay, 1.0 if hold else 0.0, Fx, Fy, nis
     return 0
+
+
+@_jit
+def _coefficients(ct, st, cp, sp, d, k1):  # pragma: no cover - compiled
+    """model._coefficients_cs, the same expressions: a1..a7 of Eqs 3, 9, 13."""
+    a1 = cp * ct - st * sp * 0.5
+    a2 = st * cp + ct * sp * 0.5
+    a3 = sp / (2.0 * d)
+    a4 = sp * ct + st * cp * 0.5
+    a5 = st * sp - ct * cp * 0.5
+    a6 = a1 * a1 + a2 * a2 + k1 * d * a3 * a3
+    a7 = k1 * cp * 0.5 * a3 - a5 * a2 - a4 * a1
+    return a1, a2, a3, a4, a5, a6, a7
+
+
+@_jit
+def _lo_hi(x, lo, hi):  # pragma: no cover - compiled
+    """Python's max(lo, min(hi, x)) with its NaN behaviour: min(hi, x) keeps hi unless x < hi,
+    max(lo, y) keeps lo unless y > lo (a NaN x gives hi)."""
+    y = x if x < hi else hi
+    return y if y > lo else lo
+
+
+@_jit
+def torques(v, phi, xd_d, yd_d, xdd_d, ydd_d, a1, a2, a3, a4, a5, a6, a7, ct, st, turn_side, hold,
+            kt):  # pragma: no cover - compiled
+    """control._torques_a with control._smooth_steering (Eqs 25-35 and our smooth steering),
+    the same operations in the same order; kt = kernels.torque_constants (T_* there).
+    Returns (tau1, tau2, phi_d, phi_d_dot, turn_side)."""
+    paper, k_phi, tau1_max, sat, forward_only = kt[0] > 0.0, kt[1], kt[2], kt[4] > 0.0, kt[5] > 0.0
+    turn_threshold, turn_speed, brake_time_s, speed_floor, lim, m = kt[6], kt[7], kt[8], kt[9], kt[10], kt[13]
+    a9 = yd_d * ct - xd_d * st  # Eq 30
+    a10 = yd_d * st + xd_d * ct
+    b1 = ydd_d * ct - xdd_d * st  # Eq 32
+    b2 = -yd_d * st - xd_d * ct
+    b3 = ydd_d * st + xdd_d * ct
+    b4 = yd_d * ct - xd_d * st
+    theta_dot = v * a3
+    a9_dot = b1 + theta_dot * b2  # Eq 33
+    a10_dot = b3 + theta_dot * b4
+    a8 = a1 * a1 + a2 * a2
+    behind = False
+    if paper:
+        phi_d = math.atan(2.0 * a9 / a10) if a10 != 0.0 else math.copysign(math.pi / 2, a9)
+        den = a10 * a10 + 4.0 * a9 * a9
+        phi_d_dot = 2.0 * (a9_dot * a10 - a10_dot * a9) / den if den > 0.0 else 0.0
+    else:
+        floor2 = speed_floor * speed_floor
+        speed2 = a9 * a9 + a10 * a10
+        w = speed2 / (speed2 + floor2)
+        behind = forward_only and a10 < 0.0
+        if behind:
+            phi_d = _lo_hi(math.atan2(2.0 * a9, a10), -lim, lim)
+            phi_d_dot = 0.0
+        else:
+            phi_d = math.atan(2.0 * a9 / a10) if a10 != 0.0 else math.copysign(math.pi / 2, a9)
+            phi_d_dot = 2.0 * (a9_dot * a10 - a10_dot * a9) / (a10 * a10 + 4.0 * a9 * a9 + floor2)
+        phi_d, phi_d_dot = w * phi_d, w * phi_d_dot
+        if behind:
+            if turn_side == 0.0:
+                turn_side = 1.0 if a9 >= 0.0 else -1.0
+            q = abs(phi_d / w) if w > 0.0 else lim
+            phi_d = turn_side * (q if q < lim else lim) * w
+    if not behind:
+        turn_side = 0.0
+    tau1 = -k_phi * (phi - phi_d) + phi_d_dot  # Eq 35
+    tau1_eff = _lo_hi(tau1, -tau1_max, tau1_max) if sat else tau1
+    v_dot = (xdd_d * a1 + ydd_d * a2) / a8 + v * (a4 * a1 + a5 * a2) / a8 * tau1_eff  # Eq 25
+    if not paper and forward_only:
+        if behind:
+            fast = a9 * a9 + a10 * a10 > turn_threshold * turn_threshold
+            v_dot = ((turn_speed if fast and not hold else 0.0) - v) / brake_time_s
+        else:
+            floor_v = -v / brake_time_s
+            v_dot = floor_v if floor_v > v_dot else v_dot  # max(v_dot, -v / brake_time_s)
+    tau2 = m * (v_dot * a6 + tau1_eff * v * a7)  # Eq 15 (= Eq 26 for the paper law)
+    return tau1, tau2, phi_d, phi_d_dot, turn_side
+
+
+@_jit
+def brain_step(bx, bP, raw, tx, tP, prox, inp, kon, kt, Q, tphi, tB, tQ,
+               bx_out, bP_out, tau_out, tx_out, tP_out, out):  # pragma: no cover - compiled
+    """The whole of Brain.step's usual tick in one call (issue 15): own motion over the last
+    step (Brain._own_motion_prev: Eqs 4-5 and rows 1, 3 of Eq 17 at the previous state with
+    the applied torque), the coefficients at the state now (Brain._coefficients), brain_tick
+    (estimation, group law, safety layer), the desired velocity and the torques
+    (control._torques_a), a command that is not finite replaced by (0, 0) as Brain.step does,
+    and the actuator's torques for the radio (model._actuator_pair). inp = kernels.STEP_IN_*,
+    out = kernels.STEP_OUT_*; returns brain_tick's status (outputs undefined unless 0)."""
+    m_, d, k1, dt = kon[8], kon[9], kon[10], kon[0]
+    th, v, ph, pth, pv, pph = inp[0], inp[1], inp[2], inp[3], inp[4], inp[5]
+    tau1_p, tau2_p, u1_p, u2_p = inp[6], inp[7], inp[8], inp[9]
+    # own motion over [t_{k-1}, t_k] (model._rates_a at the previous state, its torques)
+    p1, p2, p3, p4, p5, p6, p7 = _coefficients(math.cos(pth), math.sin(pth), math.cos(pph), math.sin(pph), d, k1)
+    vv, tv, r7, t2 = pv * pv, tau1_p * pv, p7 / p6, tau2_p / (m_ * p6)
+    apx = -vv * p2 * p3 - tv * (p1 * r7 + p4) + t2 * p1
+    apy = vv * p1 * p3 - tv * (p2 * r7 + p5) + t2 * p2
+    ct, st = math.cos(th), math.sin(th)
+    a1, a2, a3, a4, a5, a6, a7 = _coefficients(ct, st, math.cos(ph), math.sin(ph), d, k1)
+    ovx, ovy = v * a1, v * a2
+    t_in = np.empty(15)
+    t_in[0], t_in[1], t_in[2], t_in[3] = apx, apy, pv * p1, pv * p2
+    for n in range(6):  # F_hat of the last tick, z
+        t_in[4 + n] = inp[10 + n]
+    t_in[10], t_in[11], t_in[12], t_in[13], t_in[14] = ovx, ovy, th, inp[16], inp[17]
+    t_out = np.empty(6)
+    status = brain_tick(bx, bP, raw, tx, tP, prox, t_in, kon, Q, tphi, tB, tQ, bx_out, bP_out, tau_out, tx_out,
+                        tP_out, t_out)
+    if status != 0:
+        return status
+    qx, qy, hold = t_out[0], t_out[1], t_out[2] > 0.0
+    if inp[18] > 0.0:  # desired_velocity = "integrated" with a desired velocity of the last tick
+        bvx, bvy = inp[19], inp[20]
+    else:
+        bvx, bvy = ovx, ovy
+    h = kt[11]
+    vdx, vdy = bvx + qx * h, bvy + qy * h
+    u1, u2, phi_d, phi_d_dot, side = torques(v, ph, vdx, vdy, qx, qy, a1, a2, a3, a4, a5, a6, a7, ct, st, inp[21],
+                                             hold, kt)
+    bad = 0.0
+    if not (math.isfinite(u1) and math.isfinite(u2)):
+        u1, u2, bad = 0.0, 0.0, 1.0
+    # the actuator's torques (model._actuator_pair)
+    tau1_max, tau2_max, rho = kt[2], kt[3], kt[12]
+    e = math.exp(-dt / rho)
+    r2 = 2.0 * rho
+    s1 = -tau1_max if u1_p < -tau1_max else (tau1_max if u1_p > tau1_max else u1_p)
+    n1 = -tau1_max if u1 < -tau1_max else (tau1_max if u1 > tau1_max else u1)
+    s2 = -tau2_max if u2_p < -tau2_max else (tau2_max if u2_p > tau2_max else u2_p)
+    n2 = -tau2_max if u2 < -tau2_max else (tau2_max if u2 > tau2_max else u2)
+    for n in range(6):
+        out[n] = t_out[n]
+    out[6], out[7], out[8], out[9], out[10] = u1, u2, phi_d, phi_d_dot, side
+    out[11], out[12] = vdx, vdy
+    out[13] = tau1_p * e + (n1 + s1 * e) * dt / r2
+    out[14] = tau2_p * e + (n2 + s2 * e) * dt / r2
+    out[15] = bad
+    return 0

@@ -41,6 +41,9 @@ class Brain:
                           if kernels.available() else None)
         # the usual tick in one compiled call (kernels.brain_tick, see _tick); None: off
         self._tick_k = kernels.brain_constants(sc) if kernels.available() else None
+        # ... and with own motion, torques and actuator too (kernels.brain_step, see _fused);
+        # None: brain_tick and the Python around it (tests compare the two)
+        self._step_k = kernels.torque_constants(sc) if self._tick_k is not None else None
 
     def _safety(self, sense: Sense, own_vel, rel_team, x_it, q_dd_d):
         """control.safety_acceleration, compiled when the kernels run (kernels.safety, the
@@ -92,6 +95,12 @@ class Brain:
         (None in its place): a robot over zenoh sends its broadcast inside the Actuate
         (Actuate.radio, the same floats), and building the message it does not send costs
         ~4 us a tick (issue 15)."""
+        declined = False  # kernels.brain_step declined this tick: brain_tick would as well
+        if self._step_k is not None and self._tick_k is not None and self.prev is not None:
+            done = self._fused(sense, radio)
+            if done:
+                return done
+            declined = done is False
         sc = self.sc
         c, rp, tp = sc.control, sc.robot, sc.target
         vel_prev, acc_prev = self._own_motion_prev(sense)
@@ -106,7 +115,7 @@ class Brain:
         # the usual tick (target known and measured, one packet from every teammate, in
         # order, none new): estimation and group law in one compiled call (_tick)
         ticked = None
-        if (self._tick_k is not None and have_z and self.target.x is not None and self.bank.compiled
+        if (not declined and self._tick_k is not None and have_z and self.target.x is not None and self.bank.compiled
                 and self.target.compiled and self._safety_k is not None and sense.receptions
                 and sense.receptions.senders() == self.bank.ids):
             ticked = self._tick(sense, t_prev, vel_prev, acc_prev, own_vel, z)
@@ -167,6 +176,61 @@ class Brain:
         self.last_info = info
         self.prev = sense
         return self._messages(sense, (u1, u2), x_it, rel_pos, F_hat, radio)
+
+    def _fused(self, sense: Sense, radio: bool):
+        """The usual tick (target known and measured, one packet from every teammate, in
+        order, none new, a last tick to take the own motion from) as one compiled call,
+        kernels.brain_step: own motion, coefficients, brain_tick, desired velocity, torques,
+        actuator. Issue 15: the Python around brain_tick was ~50 us a robot-tick with cold
+        caches. Returns step's messages; None when the tick is not the usual one, False when
+        the kernel declined (brain_tick would too: the same inputs, bit for bit); nothing
+        changed then, and step's separate steps run."""
+        cam, tr = sense.camera, sense.tracer
+        bank, target = self.bank, self.target
+        if (cam is None or tr is None or target.x is None or not bank.compiled or not target.compiled
+                or self._safety_k is None or not sense.receptions or sense.receptions.senders() != bank.ids):
+            return None
+        c, p = self.sc.control, self.prev
+        z = _target_z_list(cam[0], cam[1], tr[0], tr[1])  # Eqs 74, 77
+        t_prev = sense.t_s - self.dt
+        M = len(bank.ids)
+        on = c.safety and bool(sense.proximity)
+        prox = np.array(sense.proximity, dtype=float) if on else _NO_PROXIMITY
+        f = self.F_hat.tolist()
+        qd = self.q_d_d if c.desired_velocity == "integrated" else None
+        tp, up = sense.tau_prev, sense.u_prev
+        inp = np.array((sense.theta, sense.v, sense.phi, p.theta, p.v, p.phi, tp[0], tp[1], up[0], up[1], f[0], f[1],
+                        z[0], z[1], z[2], z[3], self._group_R_R(t_prev), 1.0 if on else 0.0,
+                        0.0 if qd is None else 1.0, 0.0 if qd is None else qd[0], 0.0 if qd is None else qd[1],
+                        self._turn_side), dtype=float)
+        bx, bP, tau = np.empty((M, 8)), np.empty((M, 8, 8)), np.empty((M, 2))
+        tx, tP, out = np.empty(4), np.empty((4, 4)), np.empty(kernels.STEP_OUT_SIZE)
+        status = kernels.brain_step(
+            np.ascontiguousarray(bank.x), np.ascontiguousarray(bank.P),
+            np.ascontiguousarray(sense.receptions.array, dtype=np.float64), np.ascontiguousarray(target.x),
+            np.ascontiguousarray(target.P), prox, inp, self._tick_k, self._step_k, bank.Q, target.phi, target.B,
+            target.Q, bx, bP, tau, tx, tP, out)
+        if status != 0:
+            return None if status < 0 else False  # -1: the kernels went off (a compile failure)
+        bank.x, bank.P, bank.tau = bx, bP, tau
+        bank.last_heard[:] = t_prev
+        o = out.tolist()
+        target.x, target.P, target.nis = tx, tP, o[5]
+        F_hat = (o[3], o[4])
+        self.F_hat = np.array(F_hat)
+        u1, u2, side, t1, t2 = o[6], o[7], o[10], o[13], o[14]
+        self.q_d_d = (o[11], o[12])
+        self._turn_side = side
+        if o[15] > 0.0:
+            self.nonfinite_commands += 1
+        self.last_info = {"phi_d": o[8], "phi_d_dot": o[9], "turn_side": side}
+        self.prev = sense
+        th, v, ph = sense.theta, sense.v, sense.phi
+        act = Actuate(robot=self.robot, k=sense.k, u=(u1, u2), radio=(th, v, ph, t1, t2))
+        rad = Radio(robot=self.robot, k=sense.k, theta=th, v=v, phi=ph, tau=(t1, t2)) if radio else None
+        est = Estimate(robot=self.robot, k=sense.k, teammates=tuple(bank.ids),
+                       rel_pos=tuple(zip(bx[:, 0].tolist(), bx[:, 2].tolist())), target=tuple(tx.tolist()), force=F_hat)
+        return act, rad, est
 
     def _group_R_R(self, t_prev: float) -> float:
         """R_R for the group as this robot sees it: itself, the filters it holds and the

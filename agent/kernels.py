@@ -8,7 +8,9 @@ check of a Sense's receptions block (`receptions_check`, in the processes that l
 kernels), and `brain_tick`: the usual tick's target predict, bank step, target update,
 escape force, group law and safety layer in one call, since with cold caches (a run of
 30-odd processes on 2 cores) each separate step's Python and dispatch cost 2-4 times its hot time
-(issue 15; docs/ARCHITECTURE.md "The usual tick in one call").
+(issue 15; docs/ARCHITECTURE.md "The usual tick in one call"), and `brain_step`: brain_tick
+with the own motion before it and the desired velocity, torques and actuator after it
+(control._torques_a, model._actuator_pair: Brain.step's whole usual tick).
 
 Why compiled: a robot runs one 8-state EKF per teammate every tick. In Python, even with
 per-filter terms on floats and the matrix products batched in numpy (TeammateBank's
@@ -24,8 +26,8 @@ x' = x+ + f(x+, tau_j) dt, P' = F P+ F' + Q with F = I + df/dX dt. Only the roun
 together to 1e-10, and both to filterpy.
 
 The kernel spells out the formulas of model._coefficients_cs, model._rates_a,
-model._jacobian_a, estimate._teammate_terms and control.desired_acceleration (group_law)
-instead of compiling and calling them: numba
+model._jacobian_a, estimate._teammate_terms, control.desired_acceleration (group_law) and
+control._torques_a (torques) instead of compiling and calling them: numba
 can compile them, but its on-disk cache only notices changes to the file of the function it
 caches, so an edit of agent/model.py would leave a stale kernel. The copies are held to the
 originals by the step-by-step equality tests (any drift fails them at 1e-11).
@@ -43,7 +45,8 @@ import os
 
 ENV_JIT = "HUNT_JIT"
 # the compiled functions, by their names in agent._kernels_jit and in _state
-KERNELS = ("bank_update_predict_raw", "bank_predict", "ekf_update", "safety", "receptions_check", "brain_tick")
+KERNELS = ("bank_update_predict_raw", "bank_predict", "ekf_update", "safety", "receptions_check", "brain_tick",
+           "brain_step")
 _OFF = ("0", "false", "no", "off")
 
 _state: dict = {}  # KERNELS once built; "ok"; "reason" why not
@@ -179,6 +182,45 @@ def brain_tick(bx, bP, raw, tx, tP, prox, inp, kon, Q, tphi, tB, tQ, bx_out, bP_
                  tx_out, tP_out, out)
 
 
+# brain_step's inputs of a tick, `inp`: theta, v, Phi now; theta, v, Phi of the last tick's
+# sense; tau_prev (2), u_prev (2); the escape force of the last tick (2); z (4, Eqs 74, 77);
+# R_R; whether the safety layer runs (1.0); whether the desired velocity of the last tick is
+# the base (1.0: desired_velocity = "integrated" and one exists) and it (2); the turn side
+STEP_IN_SIZE = 22
+# its outputs, `out`: brain_tick's 6 (q_dd_x, q_dd_y, hold, F_x, F_y, nis), then u1, u2,
+# Phi_d, Phi_d_dot, the turn side, the desired velocity (2), the actuator's tau1, tau2, and
+# 1.0 when the command was not finite (replaced by 0, 0)
+STEP_OUT_SIZE = 16
+# the torques' constants, `kt` (torque_constants): the paper's steering law (1.0) or ours,
+# k_phi, tau1_max, tau2_max, tau2_with_saturated_tau1, forward_only, turn_threshold,
+# turn_speed, brake_time_s, speed_floor, steer_limit, the horizon h, rho, m
+T_SIZE = 14
+
+
+def torque_constants(sc) -> np.ndarray:
+    """brain_step's `kt` for a Scenario (see T_SIZE)."""
+    import numpy as np
+
+    c, r = sc.control, sc.robot
+    paper = c.steering_law == "paper"
+    h = c.horizon_s if c.steering_law == "smooth" else sc.run.dt_s
+    kt = np.array([1.0 if paper else 0.0, c.k_phi, r.tau1_max, r.tau2_max, 1.0 if c.tau2_with_saturated_tau1 else 0.0,
+                   1.0 if c.forward_only else 0.0, c.turn_threshold, c.turn_speed, c.brake_time_s, c.speed_floor,
+                   r.steer_limit, h, r.rho, r.m], dtype=float)
+    assert kt.shape == (T_SIZE,), kt.shape
+    return kt
+
+
+def brain_step(bx, bP, raw, tx, tP, prox, inp, kon, kt, Q, tphi, tB, tQ, bx_out, bP_out, tau_out, tx_out, tP_out,
+               out) -> int:
+    """All of Brain.step's usual tick in one compiled call (agent._kernels_jit.brain_step): own
+    motion, brain_tick, desired velocity, torques, the actuator's torques for the radio. 0
+    when it ran; brain_tick's 1, 2, 3 (outputs undefined), or -1 when the kernels are off:
+    the caller then runs the separate steps."""
+    return _call("brain_step", -1, bx, bP, raw, tx, tP, prox, inp, kon, kt, Q, tphi, tB, tQ, bx_out, bP_out,
+                 tau_out, tx_out, tP_out, out)
+
+
 def warm() -> float:
     """Compile (or load from numba's cache) every kernel now, so that no tick pays for it:
     the first compile takes seconds, far past a lockstep deadline. Returns the seconds it
@@ -205,6 +247,10 @@ def warm() -> float:
                np.eye(4), np.ones((1, 2)), np.zeros(IN_SIZE), np.ones(K_SIZE), np.zeros((8, 8)), np.eye(4),
                np.zeros((4, 2)), np.zeros((4, 4)), np.empty((1, 8)), np.empty((1, 8, 8)), np.empty((1, 2)),
                np.empty(4), np.empty((4, 4)), np.empty(6))
+    brain_step(x, P, np.array([[1.0, -40.0, 0.1, 0.0, 0.5, 0.0, 0.0, 0.0]]), np.array([3.0, 0.0, 4.0, 0.0]),
+               np.eye(4), np.ones((1, 2)), np.zeros(STEP_IN_SIZE), np.ones(K_SIZE), np.ones(T_SIZE), np.zeros((8, 8)),
+               np.eye(4), np.zeros((4, 2)), np.zeros((4, 4)), np.empty((1, 8)), np.empty((1, 8, 8)), np.empty((1, 2)),
+               np.empty(4), np.empty((4, 4)), np.empty(STEP_OUT_SIZE))
     return time.perf_counter() - t0 if _state["ok"] else 0.0
 
 

@@ -330,16 +330,19 @@ def test_a_kernel_numba_cannot_compile_turns_the_kernels_off_and_the_bank_still_
 
 
 def _spy_brain_tick(monkeypatch) -> list:
-    """Wrap kernels.brain_tick: the list gets (status, M, hold, proximity returns) per call."""
+    """Wrap kernels.brain_tick and kernels.brain_step (which runs brain_tick inside): the list
+    gets (status, M, hold, proximity returns) per call of either."""
     calls = []
-    real = kernels.brain_tick
 
-    def spy(bx, bP, raw, tx, tP, prox, inp, *rest):
-        status = real(bx, bP, raw, tx, tP, prox, inp, *rest)
-        calls.append((status, len(bx), rest[-1][2] if status == 0 else 0.0, len(prox)))
-        return status
+    def wrap(real):
+        def spy(bx, bP, raw, tx, tP, prox, inp, *rest):
+            status = real(bx, bP, raw, tx, tP, prox, inp, *rest)
+            calls.append((status, len(bx), rest[-1][2] if status == 0 else 0.0, len(prox)))
+            return status
+        return spy
 
-    monkeypatch.setattr(kernels, "brain_tick", spy)
+    monkeypatch.setattr(kernels, "brain_tick", wrap(kernels.brain_tick))
+    monkeypatch.setattr(kernels, "brain_step", wrap(kernels.brain_step))
     return calls
 
 
@@ -407,6 +410,65 @@ def test_the_fused_tick_equals_the_separate_steps(scenario, robots, duration, mo
     assert near > 0.5 * len(ran)  # the safety layer runs inside the fused call
     if robots == 32:  # and holds bodies apart there: 22 robot-ticks since the spawn keeps
         assert holds >= 10  # bodies apart (session 17; before, overlapping spawns gave > 50)
+
+
+@pytest.mark.parametrize("scenario, robots, duration, sets", [
+    ("hunt", 8, 25.0, ()), ("cover", 6, 20.0, ()), ("hunt", 32, 3.0, ()),
+    ("hunt", 6, 20.0, ("control.steering_law=paper",)),
+    ("hunt", 6, 20.0, ("control.desired_velocity=integrated", "control.tau2_with_saturated_tau1=false")),
+], ids=["hunt8", "cover6", "hunt32", "paper-steering", "integrated"])
+def test_the_whole_step_in_one_call_equals_brain_tick_and_its_python_bit_for_bit(scenario, robots, duration, sets,
+                                                                                 monkeypatch):
+    """kernels.brain_step (own motion, coefficients, brain_tick, desired velocity, torques,
+    actuator: Brain._fused) against brain_tick with Brain.step's Python around it (the
+    brain's copy with _step_k off), at every robot-tick of a run: the same floats (commands,
+    the radio's torques, estimates, filters, desired velocity, turn side, last_info), not
+    merely close, so that a run is the same whichever path a tick takes. It must carry
+    nearly every tick."""
+    import copy
+
+    from tools.scenario_files import load_scenario
+    from world.core import World
+
+    sc = load_scenario(scenario, sets, robots=robots, duration=duration)
+    world = World(sc)
+    brains = {}
+    for i in range(robots):
+        world.add_robot(i)
+        brains[i] = Brain(sc, i)
+    ran = [0]
+    real = kernels.brain_step
+
+    def count(*args):
+        status = real(*args)
+        ran[0] += status == 0
+        return status
+
+    monkeypatch.setattr(kernels, "brain_step", count)
+    ticks = 0
+    for _ in range(sc.run.steps):
+        commands, radios = {}, []
+        for i, sense in sorted(world.sense().items()):
+            ref = copy.deepcopy(brains[i])
+            ref._step_k = None  # brain_tick and the Python around it
+            b = brains[i]
+            act, radio, est = b.step(sense)
+            act_r, radio_r, est_r = ref.step(sense)
+            ticks += 1
+            assert (act, radio) == (act_r, radio_r)
+            assert (est.teammates, est.rel_pos, est.force) == (est_r.teammates, est_r.rel_pos, est_r.force)
+            np.testing.assert_array_equal(est.target, est_r.target)  # NaN before the target is seen
+            for got, want in ((b.bank.x, ref.bank.x), (b.bank.P, ref.bank.P), (b.bank.tau, ref.bank.tau),
+                              (b.target.x, ref.target.x), (b.target.P, ref.target.P), (b.F_hat, ref.F_hat)):
+                np.testing.assert_array_equal(got, want)
+            assert (b.q_d_d, b._turn_side, b.last_info, b.nonfinite_commands) == \
+                (ref.q_d_d, ref._turn_side, ref.last_info, ref.nonfinite_commands)
+            commands[i] = act.u
+            radios.append(radio)
+        world.radio(radios)
+        world.step(commands)
+    print(f"\n[brain_step] {scenario} {robots} {sets}: {ran[0]} of {ticks} robot-ticks in one call")
+    assert ran[0] >= 0.85 * ticks
 
 
 def _brains_after(sc, ticks: int, bank_compiled: bool = True, target_compiled: bool = True):
