@@ -708,6 +708,17 @@ def test_the_launcher_spools_what_it_keeps_to_disk_in_order_and_counts_a_full_di
         for data in payloads[:10]:
             spool.append(data)
         assert (len(spool), spool.lost) == (0, 10)
+        spool.extend(payloads[:7])  # a batch (one write, a drain's estimates) is lost whole
+        assert (len(spool), spool.lost) == (0, 17)
+
+    spool = Spool(threading.Lock())  # batches and single appends interleave, in order
+    spool.extend(payloads[:5])
+    spool.append(b"one")
+    spool.extend([])
+    spool.extend(payloads[5:2002])
+    assert len(spool) == len(payloads) + 1 and spool.lost == 0
+    assert spool.read() == payloads[:5] + [b"one"] + payloads[5:]
+    spool.close()
 
 
 def _synthetic_messages(K: int, late_id: int = 5, late_from: int = 50):

@@ -181,7 +181,20 @@ class Spool:
         self.lost = 0
 
     def append(self, data: bytes) -> None:
-        record = self._LEN.pack(len(data)) + data
+        self.extend((data,))
+
+    def extend(self, datas) -> None:
+        """Append every byte string of `datas` with one write: a drain of N estimates is one
+        system call, not N (32 records of 769 bytes: ~21 us against ~96, issue 15). A write
+        that fails loses the whole batch, counted in `lost`, and leaves the file as it was."""
+        pack = self._LEN.pack
+        parts = []
+        for data in datas:
+            parts.append(pack(len(data)))
+            parts.append(data)
+        if not parts:
+            return
+        record, n = b"".join(parts), len(parts) // 2
         with self.lock:
             try:
                 written = self.file.write(record)
@@ -189,10 +202,10 @@ class Spool:
                 written = -1
             if written == len(record):
                 self.end += written
-                self.count += 1
+                self.count += n
                 return
-            self.lost += 1
-            try:  # drop a partial record, so the ones after it still line up
+            self.lost += n
+            try:  # drop a partial batch, so the records after it still line up
                 self.file.truncate(self.end)
                 self.file.seek(self.end)
             except OSError:
@@ -242,6 +255,7 @@ class Spool:
 
 ESTIMATE_FIFO = 1 << 16  # estimates the launcher's channel holds between two drains
 ESTIMATE_DRAIN_S = 0.02  # s between two drains of an empty estimate channel
+ESTIMATE_BATCH = 256  # estimates spooled with one write at most (bounds the batch's memory)
 
 
 class Collector:
@@ -287,7 +301,15 @@ class Collector:
         self._est_thread.start()
 
     def _drain_estimates(self) -> int:
-        return drain(self._est_sub, self.on_estimate)
+        """Spool what the channel holds, up to ESTIMATE_BATCH payloads a write."""
+        total = 0
+        while True:
+            batch: list[bytes] = []
+            n = drain(self._est_sub, lambda sample: batch.append(sample.payload.to_bytes()), ESTIMATE_BATCH)
+            self.raw_estimates.extend(batch)
+            total += n
+            if n < ESTIMATE_BATCH:
+                return total
 
     def _drain_loop(self) -> None:
         while not self._est_stop.is_set():
