@@ -72,12 +72,20 @@ RUNS_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__
 _RUNS_BEFORE = pytest.StashKey[dict]()
 
 
-def _runs_listing() -> dict[str, int]:
-    """The checkout's runs/ (where `hunt up` records by default): name -> mtime_ns."""
-    try:
-        return {e.name: e.stat().st_mtime_ns for e in os.scandir(RUNS_DIR)}
-    except FileNotFoundError:
-        return {}
+def _runs_listing() -> dict[str, tuple[int, int]]:
+    """Everything under the checkout's runs/ (where `hunt up` records by default), however
+    deep: relative path -> (mtime_ns, size), so that a file rewritten inside an existing
+    folder counts too."""
+    out = {}
+    for root, dirs, files in os.walk(RUNS_DIR):
+        for name in dirs + files:
+            path = os.path.join(root, name)
+            try:
+                st = os.stat(path)
+            except OSError:  # vanished meanwhile
+                continue
+            out[os.path.relpath(path, RUNS_DIR)] = (st.st_mtime_ns, st.st_size)
+    return out
 
 
 def pytest_sessionfinish(session, exitstatus):
