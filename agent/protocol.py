@@ -238,6 +238,8 @@ _RANGES = {
     "n_alive": (0, MAX_ROBOT_ID),
     "t_s": (0.0, 1e9),
 }
+_K_MAX = _RANGES["k"][1]
+_T_MIN, _T_MAX = _RANGES["t_s"][0], min(_RANGES["t_s"][1], MAX_ABS)
 MESSAGE_TYPES = {
     c.__name__: c
     for c in (Sense, Actuate, Radio, Estimate, Clock, Truth, Stats, LogLine, JoinRequest, JoinReply)
@@ -467,26 +469,52 @@ def _contact(v, path) -> tuple[float, int, int, float]:
     return (_float(items[0], f"{path}[0]"), a, b, speed)
 
 
+def _sense_checked(d: dict) -> Sense:
+    """Sense from its wire map field by field, naming the first bad one (the fast path of
+    _decode_fields takes the usual message; tests/test_fuzz.py holds the two together)."""
+    g = d.get
+    cam, tr = g("camera"), g("tracer")
+    return Sense(
+        robot=_int(g("robot"), "robot"),
+        k=_int(g("k"), "k"),
+        t_s=_float(g("t_s"), "t_s"),
+        theta=_float(g("theta"), "theta"),
+        v=_float(g("v"), "v"),
+        phi=_float(g("phi"), "phi"),
+        tau_prev=_floats(g("tau_prev"), "tau_prev", 2),
+        u_prev=_floats(g("u_prev"), "u_prev", 2),
+        camera=None if cam is None else _floats(cam, "camera", 2),
+        tracer=None if tr is None else _floats(tr, "tracer", 2),
+        receptions=_receptions(g("receptions")),
+        n_alive=_int(g("n_alive"), "n_alive"),
+        proximity=_pairs(g("proximity"), "proximity"),
+    )
+
+
 def _decode_fields(name: str, d: dict):
     nan_ok = _NAN_OK.get(name, set())
     g = d.get
     if name == "Sense":
         cam, tr = g("camera"), g("tracer")
-        return Sense(
-            robot=_int(g("robot"), "robot"),
-            k=_int(g("k"), "k"),
-            t_s=_float(g("t_s"), "t_s"),
-            theta=_float(g("theta"), "theta"),
-            v=_float(g("v"), "v"),
-            phi=_float(g("phi"), "phi"),
-            tau_prev=_floats(g("tau_prev"), "tau_prev", 2),
-            u_prev=_floats(g("u_prev"), "u_prev", 2),
-            camera=None if cam is None else _floats(cam, "camera", 2),
-            tracer=None if tr is None else _floats(tr, "tracer", 2),
-            receptions=_receptions(g("receptions")),
-            n_alive=_int(g("n_alive"), "n_alive"),
-            proximity=_pairs(g("proximity"), "proximity"),
-        )
+        r, k, t, th, v, ph, n = g("robot"), g("k"), g("t_s"), g("theta"), g("v"), g("phi"), g("n_alive")
+        # fast path (an agent decodes one a tick): the seven scalars checked at once, exactly
+        # what _int and _float accept for them (ints within their _RANGES, floats within
+        # +-MAX_ABS, t_s within its range); anything else goes to _sense_checked, which names it
+        if (type(r) is int and 0 <= r <= MAX_ROBOT_ID and type(k) is int and 0 <= k <= _K_MAX
+                and type(n) is int and 0 <= n <= MAX_ROBOT_ID and type(t) is float and _T_MIN <= t <= _T_MAX
+                and type(th) is float and -MAX_ABS <= th <= MAX_ABS and type(v) is float
+                and -MAX_ABS <= v <= MAX_ABS and type(ph) is float and -MAX_ABS <= ph <= MAX_ABS):
+            return Sense(
+                robot=r, k=k, t_s=t, theta=th, v=v, phi=ph,
+                tau_prev=_floats(g("tau_prev"), "tau_prev", 2),
+                u_prev=_floats(g("u_prev"), "u_prev", 2),
+                camera=None if cam is None else _floats(cam, "camera", 2),
+                tracer=None if tr is None else _floats(tr, "tracer", 2),
+                receptions=_receptions(g("receptions")),
+                n_alive=n,
+                proximity=_pairs(g("proximity"), "proximity"),
+            )
+        return _sense_checked(d)
     if name == "Actuate":
         radio = g("radio")
         return Actuate(robot=_int(g("robot"), "robot"), k=_int(g("k"), "k"), u=_floats(g("u"), "u", 2),
@@ -610,8 +638,8 @@ def decode(data: bytes, expect: type | None = None) -> tuple[Any, int, int]:
     if isinstance(stamp, bool) or not isinstance(stamp, int):
         raise _fail("stamp_ns", "expected an integer", stamp)
     known = _FIELDS[name]
-    extra = [key for key in d if key not in known]
-    if extra:
+    if not known.issuperset(d):  # C-level over the keys; the first unknown one is named below
+        extra = [key for key in d if key not in known]
         raise _fail(str(extra[0]), f"unknown field of {schema}", d[extra[0]])
     try:
         msg = _decode_fields(name, d)

@@ -118,6 +118,47 @@ def wire(msg) -> dict:
     return msgpack.unpackb(P.encode(msg, seq=5, stamp_ns=123), raw=False)
 
 
+@pytest.mark.parametrize("msg", VALID, ids=lambda m: type(m).__name__)
+def test_an_unknown_field_is_named_after_every_known_one(msg):
+    """A field the message type does not have is refused by name, wherever it sits among
+    the known ones (decode checks the keys at once and names the first unknown)."""
+    d = wire(msg)
+    for at in (0, len(d) // 2, len(d)):
+        items = list(d.items())
+        items.insert(at, ("zz_extra", 1))
+        items.insert(at, ("speed_limit", [1.0]))
+        with pytest.raises(P.ProtocolError, match=r"field 'speed_limit': unknown field of hunt\."):
+            P.decode(pack(dict(items)), type(msg))
+
+
+SCALAR_PROBES = [0, 1, -1, 7, P.MAX_ROBOT_ID, P.MAX_ROBOT_ID + 1, 2**62, 2**62 + 1, True, False, 0.0, -0.0, 0.35,
+                 -0.35, 1e9, -1e9, 1e9 + 1e3, -1e9 - 1e3, 1e300, math.nan, math.inf, -math.inf, None, "0", [0.1]]
+
+
+@pytest.mark.parametrize("field", ["robot", "k", "t_s", "theta", "v", "phi", "n_alive"])
+def test_the_sense_fast_path_accepts_and_refuses_what_the_field_checks_do(field):
+    """protocol._decode_fields checks a Sense's seven scalars at once (an agent decodes one a
+    tick); protocol._sense_checked checks them one by one. For every scalar replaced by ints,
+    bools, floats at and past every bound, NaN, inf, None, a string, a list: the same Sense
+    or the same ProtocolError from both."""
+    def outcome(f, d):
+        try:
+            return f(d)
+        except P.ProtocolError as exc:
+            return str(exc)
+
+    seen = set()
+    for msg in (m for m in VALID if type(m) is P.Sense):
+        for value in SCALAR_PROBES:
+            d = wire(msg)
+            d[field] = value
+            fast, slow = outcome(lambda x: P._decode_fields("Sense", x), d), outcome(P._sense_checked, d)
+            assert type(fast) is type(slow) and (fast == slow if isinstance(fast, str) else P.encode(fast) == P.encode(slow)), \
+                (field, value, fast, slow)
+            seen.add(isinstance(fast, str))
+    assert seen == {True, False}  # both kinds of outcome were probed
+
+
 def pack(value) -> bytes:
     return msgpack.packb(value, use_bin_type=True)
 
