@@ -66,6 +66,19 @@ _F_COLS = np.array([[0, 1, -1, -1], [1, 4, 6, 7], [2, 3, -1, -1], [3, 4, 6, 7], 
 
 
 @_jit
+def _coefficients(ct, st, cp, sp, d, k1):  # pragma: no cover - compiled
+    """model._coefficients_cs, the same expressions: a1..a7 of Eqs 3, 9, 13."""
+    a1 = cp * ct - st * sp * 0.5
+    a2 = st * cp + ct * sp * 0.5
+    a3 = sp / (2.0 * d)
+    a4 = sp * ct + st * cp * 0.5
+    a5 = st * sp - ct * cp * 0.5
+    a6 = a1 * a1 + a2 * a2 + k1 * d * a3 * a3
+    a7 = k1 * cp * 0.5 * a3 - a5 * a2 - a4 * a1
+    return a1, a2, a3, a4, a5, a6, a7
+
+
+@_jit
 def _predict_filter(xp, Pu, tau1, tau2, ax, ay, m_, d, k1, dt, Q, F, T, x_out, P_out, n):  # pragma: no cover
     """One teammate filter's prediction from (xp, Pu) to the next tick with the sender's
     torques (tau1, tau2), into x_out[n], P_out[n]; F, T: (8, 8) scratch. The prediction of
@@ -74,13 +87,7 @@ def _predict_filter(xp, Pu, tau1, tau2, ax, ay, m_, d, k1, dt, Q, F, T, x_out, P
     # model._jacobian_a with the coefficients of model._coefficients_cs)
     theta, v, phi = xp[4], xp[6], xp[7]
     ct, st, cp, sp = math.cos(theta), math.sin(theta), math.cos(phi), math.sin(phi)
-    a1 = cp * ct - st * sp * 0.5
-    a2 = st * cp + ct * sp * 0.5
-    a3 = sp / (2.0 * d)
-    a4 = sp * ct + st * cp * 0.5
-    a5 = st * sp - ct * cp * 0.5
-    a6 = a1 * a1 + a2 * a2 + k1 * d * a3 * a3
-    a7 = k1 * cp * 0.5 * a3 - a5 * a2 - a4 * a1
+    a1, a2, a3, a4, a5, a6, a7 = _coefficients(ct, st, cp, sp, d, k1)
     vv, tv, r7, t2 = v * v, tau1 * v, a7 / a6, tau2 / (m_ * a6)
     v_dot = (tau2 / m_ - tv * a7) / a6
     x_dd = -vv * a2 * a3 - tv * (a1 * r7 + a4) + t2 * a1
@@ -603,19 +610,6 @@ def brain_tick(bx, bP, raw, tx, tP, prox, inp, kon, Q, tphi, tB, tQ,
             ax, ay, hold = sx, sy, shold
     out[0], out[1], out[2], out[3], out[4], out[5] = ax, ay, 1.0 if hold else 0.0, Fx, Fy, nis
     return 0
-
-
-@_jit
-def _coefficients(ct, st, cp, sp, d, k1):  # pragma: no cover - compiled
-    """model._coefficients_cs, the same expressions: a1..a7 of Eqs 3, 9, 13."""
-    a1 = cp * ct - st * sp * 0.5
-    a2 = st * cp + ct * sp * 0.5
-    a3 = sp / (2.0 * d)
-    a4 = sp * ct + st * cp * 0.5
-    a5 = st * sp - ct * cp * 0.5
-    a6 = a1 * a1 + a2 * a2 + k1 * d * a3 * a3
-    a7 = k1 * cp * 0.5 * a3 - a5 * a2 - a4 * a1
-    return a1, a2, a3, a4, a5, a6, a7
 
 
 @_jit

@@ -212,12 +212,8 @@ class Brain:
             target.Q, bx, bP, tau, tx, tP, out)
         if status != 0:
             return None if status < 0 else False  # -1: the kernels went off (a compile failure)
-        bank.x, bank.P, bank.tau = bx, bP, tau
-        bank.last_heard[:] = t_prev
         o = out.tolist()
-        target.x, target.P, target.nis = tx, tP, o[5]
-        F_hat = (o[3], o[4])
-        self.F_hat = np.array(F_hat)
+        F_hat = self._take_filters(bx, bP, tau, tx, tP, o, t_prev)
         u1, u2, side, t1, t2 = o[6], o[7], o[10], o[13], o[14]
         self.q_d_d = (o[11], o[12])
         self._turn_side = side
@@ -267,15 +263,23 @@ class Brain:
             bx, bP, tau, tx, tP, out)
         if status != 0:
             return None
-        bank.x, bank.P, bank.tau = bx, bP, tau
-        bank.last_heard[:] = t_prev
         o = out.tolist()
-        target.x, target.P, target.nis = tx, tP, o[5]
-        F_hat = (o[3], o[4])
-        self.F_hat = np.array(F_hat)
+        F_hat = self._take_filters(bx, bP, tau, tx, tP, o, t_prev)
         # the teammates' (x_ij, y_ij) as pairs: zip of the two columns (~3x cheaper than
         # tuple(map(tuple, ...)) of the (M, 2) slice's rows, the same floats)
         return tx.tolist(), tuple(zip(bx[:, 0].tolist(), bx[:, 2].tolist())), F_hat, (o[0], o[1]), o[2] > 0.0
+
+    def _take_filters(self, bx, bP, tau, tx, tP, o, t_prev: float):
+        """Keep what brain_tick / brain_step wrote: the bank's and the target's new states,
+        the NIS and the escape force (o: the kernel's `out` as a list, its first six items
+        brain_tick's). Returns F_hat as a pair."""
+        bank, target = self.bank, self.target
+        bank.x, bank.P, bank.tau = bx, bP, tau
+        bank.last_heard[:] = t_prev
+        target.x, target.P, target.nis = tx, tP, o[5]
+        F_hat = (o[3], o[4])
+        self.F_hat = np.array(F_hat)
+        return F_hat
 
     def _idle(self, sense: Sense, radio: bool = True):
         self.prev = sense

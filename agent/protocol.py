@@ -473,20 +473,23 @@ def _sense_checked(d: dict) -> Sense:
     """Sense from its wire map field by field, naming the first bad one (the fast path of
     _decode_fields takes the usual message; tests/test_fuzz.py holds the two together)."""
     g = d.get
+    return _sense(g, _int(g("robot"), "robot"), _int(g("k"), "k"), _float(g("t_s"), "t_s"),
+                  _float(g("theta"), "theta"), _float(g("v"), "v"), _float(g("phi"), "phi"),
+                  _int(g("n_alive"), "n_alive"))
+
+
+def _sense(g, robot: int, k: int, t_s: float, theta: float, v: float, phi: float, n_alive: int) -> Sense:
+    """Sense with its scalars checked already; the other fields are checked here (g: the
+    wire map's get)."""
     cam, tr = g("camera"), g("tracer")
     return Sense(
-        robot=_int(g("robot"), "robot"),
-        k=_int(g("k"), "k"),
-        t_s=_float(g("t_s"), "t_s"),
-        theta=_float(g("theta"), "theta"),
-        v=_float(g("v"), "v"),
-        phi=_float(g("phi"), "phi"),
+        robot=robot, k=k, t_s=t_s, theta=theta, v=v, phi=phi,
         tau_prev=_floats(g("tau_prev"), "tau_prev", 2),
         u_prev=_floats(g("u_prev"), "u_prev", 2),
         camera=None if cam is None else _floats(cam, "camera", 2),
         tracer=None if tr is None else _floats(tr, "tracer", 2),
         receptions=_receptions(g("receptions")),
-        n_alive=_int(g("n_alive"), "n_alive"),
+        n_alive=n_alive,
         proximity=_pairs(g("proximity"), "proximity"),
     )
 
@@ -495,7 +498,6 @@ def _decode_fields(name: str, d: dict):
     nan_ok = _NAN_OK.get(name, set())
     g = d.get
     if name == "Sense":
-        cam, tr = g("camera"), g("tracer")
         r, k, t, th, v, ph, n = g("robot"), g("k"), g("t_s"), g("theta"), g("v"), g("phi"), g("n_alive")
         # fast path (an agent decodes one a tick): the seven scalars checked at once, exactly
         # what _int and _float accept for them (ints within their _RANGES, floats within
@@ -504,16 +506,7 @@ def _decode_fields(name: str, d: dict):
                 and type(n) is int and 0 <= n <= MAX_ROBOT_ID and type(t) is float and _T_MIN <= t <= _T_MAX
                 and type(th) is float and -MAX_ABS <= th <= MAX_ABS and type(v) is float
                 and -MAX_ABS <= v <= MAX_ABS and type(ph) is float and -MAX_ABS <= ph <= MAX_ABS):
-            return Sense(
-                robot=r, k=k, t_s=t, theta=th, v=v, phi=ph,
-                tau_prev=_floats(g("tau_prev"), "tau_prev", 2),
-                u_prev=_floats(g("u_prev"), "u_prev", 2),
-                camera=None if cam is None else _floats(cam, "camera", 2),
-                tracer=None if tr is None else _floats(tr, "tracer", 2),
-                receptions=_receptions(g("receptions")),
-                n_alive=n,
-                proximity=_pairs(g("proximity"), "proximity"),
-            )
+            return _sense(g, r, k, t, th, v, ph, n)
         return _sense_checked(d)
     if name == "Actuate":
         radio = g("radio")

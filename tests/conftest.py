@@ -53,7 +53,7 @@ def pytest_configure(config):
 
     t0 = time.perf_counter()
     notice = threading.Timer(KERNELS_NOTICE_AFTER_S, lambda: print(
-        "tests: compiling the estimator kernels for this checkout (once; ~10 s on 2 cores) ...",
+        "tests: compiling the estimator kernels for this checkout (once; ~12 s on 2 cores) ...",
         file=sys.stderr, flush=True))
     notice.start()
     try:
