@@ -221,12 +221,8 @@ class Brain:
             self.nonfinite_commands += 1
         self.last_info = {"phi_d": o[8], "phi_d_dot": o[9], "turn_side": side}
         self.prev = sense
-        th, v, ph = sense.theta, sense.v, sense.phi
-        act = Actuate(robot=self.robot, k=sense.k, u=(u1, u2), radio=(th, v, ph, t1, t2))
-        rad = Radio(robot=self.robot, k=sense.k, theta=th, v=v, phi=ph, tau=(t1, t2)) if radio else None
-        est = Estimate(robot=self.robot, k=sense.k, teammates=tuple(bank.ids),
-                       rel_pos=tuple(zip(bx[:, 0].tolist(), bx[:, 2].tolist())), target=tuple(tx.tolist()), force=F_hat)
-        return act, rad, est
+        rel_pos = tuple(zip(bx[:, 0].tolist(), bx[:, 2].tolist()))
+        return self._messages(sense, (u1, u2), tx.tolist(), rel_pos, F_hat, radio, tau=(t1, t2))
 
     def _group_R_R(self, t_prev: float) -> float:
         """R_R for the group as this robot sees it: itself, the filters it holds and the
@@ -239,7 +235,9 @@ class Brain:
         return R_R
 
     def _tick(self, sense: Sense, t_prev: float, vel_prev, acc_prev, own_vel, z):
-        """The usual tick's target predict, bank step, target update, escape force, group law
+        """(Since session 18 _fused runs the usual tick whenever the kernels are on; this stays
+        the reference that tests hold kernels.brain_step to, bit for bit, with _step_k off.)
+        The usual tick's target predict, bank step, target update, escape force, group law
         and safety layer in one compiled call (kernels.brain_tick; the same equations as the
         separate steps of `step`, held to them by tests/test_kernels.py): issue 15, each
         separate step's Python and numba dispatch cost 2-4 times its hot time when the caches are
@@ -286,16 +284,16 @@ class Brain:
         return self._messages(sense, (0.0, 0.0), radio=radio)
 
     def _messages(self, sense: Sense, u: tuple[float, float], x_it=None, rel_pos=None, F_hat=None,
-                  radio: bool = True):
+                  radio: bool = True, tau=None):
         """Actuate, Radio (None with radio=False), Estimate for tick k; x_it, rel_pos, F_hat:
         self.target.x as a list, the teammates' (x_ij, y_ij) as a tuple of pairs, self.F_hat
-        as a list, if the caller has them."""
-        # model.actuator_step (Eqs 37-39) for the two channels, on floats
-        rp, dt = self.sc.robot, self.dt
-        tp, up = sense.tau_prev, sense.u_prev
+        as a list, if the caller has them; tau: the actuator's torques for u, if the caller
+        has them (brain_step computes them)."""
         u1, u2 = float(u[0]), float(u[1])
-        tau = model._actuator_pair(float(tp[0]), float(up[0]), u1, float(tp[1]), float(up[1]), u2, rp.tau1_max,
-                                   rp.tau2_max, dt, rp.rho)
+        if tau is None:  # model.actuator_step (Eqs 37-39) for the two channels, on floats
+            rp, tp, up = self.sc.robot, sense.tau_prev, sense.u_prev
+            tau = model._actuator_pair(float(tp[0]), float(up[0]), u1, float(tp[1]), float(up[1]), u2, rp.tau1_max,
+                                       rp.tau2_max, self.dt, rp.rho)
         radio = Radio(robot=self.robot, k=sense.k, theta=sense.theta, v=sense.v, phi=sense.phi, tau=tau) if radio else None
         act = Actuate(robot=self.robot, k=sense.k, u=(u1, u2), radio=(sense.theta, sense.v, sense.phi, tau[0], tau[1]))
         if x_it is None:
