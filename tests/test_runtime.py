@@ -721,6 +721,50 @@ def test_the_launcher_spools_what_it_keeps_to_disk_in_order_and_counts_a_full_di
     spool.close()
 
 
+def test_the_launcher_spools_a_drain_of_estimates_in_batches_in_order(session, run_name):
+    """Collector's drain: what the FIFO channel holds goes to the spool ESTIMATE_BATCH
+    payloads a write (one system call each), every payload once, in the order zenoh
+    delivered them. 700 estimates put through a real router while the drain thread is
+    stopped: one drain hands them on as 256 + 256 + 188."""
+    import threading
+
+    from tools import launcher as L
+
+    collector = L.Collector()
+    collector.subscribe_estimates(session, P.key_robot(run_name, "*", "estimate"))
+    collector._est_stop.set()
+    collector._est_thread.join(timeout=5.0)
+    batches = []
+    real = collector.raw_estimates.extend
+
+    def extend(datas):
+        batches.append(len(datas))
+        real(datas)
+
+    collector.raw_estimates.extend = extend
+    payloads = [P.encode(P.Estimate(k % 4, k, (), (), (1.0, 0.0, float(k), 0.0), (0.0, 0.1)), k, k) for k in range(700)]
+    seen = []  # a second subscriber of the same key: once it has all 700, so has the channel
+    lock = threading.Lock()
+
+    def count(sample):
+        with lock:
+            seen.append(1)
+
+    counter = session.declare_subscriber(P.key_robot(run_name, "*", "estimate"), count)
+    pub = session.declare_publisher(P.key_robot(run_name, 0, "estimate"))
+    for data in payloads:
+        pub.put(data)
+    wait_for(lambda: len(seen) == len(payloads), 10.0, "700 estimates delivered")
+    time.sleep(0.2)  # the channel's delivery beside the callback's
+    assert collector._drain_estimates() == len(payloads)
+    assert batches == [L.ESTIMATE_BATCH, L.ESTIMATE_BATCH, len(payloads) - 2 * L.ESTIMATE_BATCH], batches
+    assert collector.raw_estimates.read() == payloads
+    counter.undeclare()
+    collector._est_thread = None
+    collector._est_sub.undeclare()
+    collector.close()
+
+
 def _synthetic_messages(K: int, late_id: int = 5, late_from: int = 50):
     """Truth and Estimate messages of a K-tick run: robots 0-3 throughout, robot `late_id`
     from tick `late_from` (a join), numbers that differ per field."""

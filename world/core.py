@@ -37,6 +37,9 @@ KEY_RADIO = 3  # radio faults: packet-loss draws, per receiver
 KEY_PROXIMITY = 4  # proximity sensor noise, per robot (its own stream: no other draw moves)
 RADIO_NUMPY_MIN_PAIRS = 42  # (receiver, sender) pairs from which World.radio works in numpy (7 robots)
 PROXIMITY_NUMPY_MIN_ROBOTS = 8  # robots from which World._proximity finds its pairs in numpy
+SPAWN_TRIES = 200  # spawn rule: draws in one box before it widens
+SPAWN_WIDEN = 1.25  # spawn rule: the box's growth when SPAWN_TRIES draws found no free spot
+SPAWN_MAX_WIDENINGS = 40  # spawn rule: boxes it tries before it gives up (the last ~1.25^39 ~ 6000x the first)
 
 
 @functools.lru_cache(maxsize=64)
@@ -57,9 +60,6 @@ def _others(m: int) -> tuple[np.ndarray, ...]:
     for r in rows:
         r.flags.writeable = False
     return tuple(rows)
-SPAWN_TRIES = 200  # spawn rule: draws in one box before it widens
-SPAWN_WIDEN = 1.25  # spawn rule: the box's growth when SPAWN_TRIES draws found no free spot
-SPAWN_MAX_WIDENINGS = 40  # spawn rule: boxes it tries before it gives up (the last ~1.25^39 ~ 6000x the first)
 
 
 def generator(seed: int, *key: int) -> np.random.Generator:
