@@ -263,7 +263,7 @@ CUT_AT_S = 4.0  # s wall after the world started: the veth goes down ...
 CUT_FOR_S = 10.0  # ... for this long, then up again
 REALTIME_DURATION_S = 32.0  # s simulated = wall (rate 1)
 PARTITION_AGENT_ARGS = ("--world-timeout-s", "30", "--world-grace-s", "30")  # above the cut: ride it out
-LEAVE_WINDOW_S = (CUT_AT_S, CUT_AT_S + CUT_FOR_S + 1.5)  # the lease (4 s) ends the link within the cut
+LEAVE_WINDOW_S = (CUT_AT_S, CUT_AT_S + CUT_FOR_S)  # the lease (4 s) ends the link within the cut, on both sides
 REJOIN_AFTER_RESTORE_S = 20.0  # s, the link re-made (retry <= 1 s) and the tokens back: ~1.4 s
 # measured alone; one CI run after the compose tests took more than 10 s (not understood)
 KILL_TOL_S = 2.0  # s, from the SIGKILL of an agent to its leave (realtime: ROUTER_GRACE_S + a tick)
@@ -306,21 +306,33 @@ def test_a_cut_between_the_hosts_is_ridden_out_and_membership_says_what_happened
     finally:
         hosts.restore()
     t_restore = time.monotonic() - t0
+
+    def tails() -> str:  # what each side saw
+        return "\n".join(f"--- {p.name}:\n{p.stderr()[-800:]}" for p in (world, ra, rb, *(agents[i] for i in ROBOTS_B)))
+
+    # both routers saw the link go within the cut. Router A (the listener, sending the world's
+    # traffic into the cut) once kept its dead transport until after the restore (zenoh flushes an
+    # expired TLS link first: LINK_UNACKED_MS in tools/router.py), took B's new link into it and
+    # never re-declared the world's join queryable to B: agent 4 below went unanswered
+    for r in (ra, rb):
+        assert "lost the link to router" in r.stderr(), f"{r.name} did not see the cut within {CUT_FOR_S:g} s\n{tails()}"
     try:
         wait_for(lambda: all(f"robot {i} joined at" in world.stderr() for i in ROBOTS_B) or world.poll() is not None,
                  REJOIN_AFTER_RESTORE_S, "robots 2 and 3 back in the world")
-    except AssertionError as exc:  # say what each side saw
-        tails = {p.name: p.stderr()[-800:] for p in (world, ra, rb, *(agents[i] for i in ROBOTS_B))}
-        raise AssertionError(f"{exc}\n" + "\n".join(f"--- {n}:\n{t}" for n, t in tails.items())) from None
+        assert world.poll() is None, "the world's run ended before robots 2 and 3 were back"
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}\n{tails()}") from None
     agents[3].popen.kill()
     t_kill = time.monotonic() - t0
     agents[4] = hunt_in(procs, b, "agent-4", creds, "robot-4", "agent", "--run", run, *PARTITION_AGENT_ARGS)
     assert world.wait(RUN_TIMEOUT_S) == 0, world.stderr()[-3000:]
     for i, p in agents.items():
-        # with the routers' own words: agent 4's join (a query B -> A after the re-link) went
-        # unanswered in CI twice (not reproduced here); zenoh's routing errors would show there
-        assert p.wait(EXIT_TIMEOUT_S) == (-signal.SIGKILL if i == 3 else 0), (
-            f"agent {i}: {p.stderr()[-2000:]}\n--- router-a:\n{ra.stderr()[-1500:]}\n--- router-b:\n{rb.stderr()[-1500:]}")
+        try:  # with the routers' own words (agent 4's join is a query B -> A over the re-made link)
+            status: int | str = p.wait(EXIT_TIMEOUT_S)
+        except AssertionError as exc:
+            status = str(exc)
+        assert status == (-signal.SIGKILL if i == 3 else 0), (
+            f"agent {i}: {status}\n{p.stderr()[-2000:]}\n--- router-a:\n{ra.stderr()[-1500:]}\n--- router-b:\n{rb.stderr()[-1500:]}")
     assert rec.wait(EXIT_TIMEOUT_S) == 0, rec.stderr()[-2000:]
     no_traceback(ra, rb, world, rec, *agents.values())
     for r in (ra, rb):
@@ -354,3 +366,41 @@ def test_a_cut_between_the_hosts_is_ridden_out_and_membership_says_what_happened
     relinked = {ln.source for ln in lines if ln.text.startswith("linked to router")}
     assert len(relinked) == 2, texts
     assert sum("its liveliness token vanished" in t for t in texts) == 3, texts  # 2, 3 (the cut), 3 (the kill)
+
+
+LINK_SOCKETS_PROBE = """
+import json, socket, sys
+from tools.router import LinkSockets
+far_ip, unacked_ms = sys.argv[1], int(sys.argv[2])
+def pair(ip):
+    srv = socket.socket(); srv.bind((ip, 0)); srv.listen()
+    c = socket.create_connection(srv.getsockname()); a, _ = srv.accept()
+    return srv, c, a
+far, near = pair(far_ip), pair("127.0.0.1")
+pending = socket.socket()  # not connected: looked at again on the next poll
+ls = LinkSockets(unacked_ms)
+ls.poll()
+opt = lambda s: s.getsockopt(socket.IPPROTO_TCP, socket.TCP_USER_TIMEOUT)
+late = socket.create_connection(far[0].getsockname())  # opened after the first look
+pending.connect(far[0].getsockname())
+ls.poll()
+print(json.dumps({"far": [opt(s) for s in far], "near": [opt(s) for s in near], "late": opt(late),
+                  "pending": opt(pending), "bounded": ls.bounded}))
+"""
+
+
+def test_a_mesh_router_bounds_unacknowledged_data_on_its_links_to_other_hosts_only(hosts):
+    """tools.router.LinkSockets on real sockets in host A: connected TCP sockets to another
+    address (192.0.2.1 here, not loopback) get TCP_USER_TIMEOUT, listeners and loopback ones
+    keep the kernel's default (0), a socket connected after a look is caught by the next."""
+    unacked_ms = 1234
+    out = subprocess.run([*hosts.a.exec, sys.executable, "-c", LINK_SOCKETS_PROBE, hosts.a.ip, str(unacked_ms)],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    # far and near: listener, connecting side, accepted side (`late` and `pending` wait in the
+    # listener's queue, never accepted: no descriptor on that side)
+    assert got["far"] == [0, unacked_ms, unacked_ms], got
+    assert got["near"] == [0, 0, 0], got
+    assert got["late"] == unacked_ms and got["pending"] == unacked_ms, got
+    assert got["bounded"] == 2 + 2, got

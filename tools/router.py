@@ -20,8 +20,11 @@ or no world appeared within WORLD_WAIT_S.
 
 from __future__ import annotations
 
+import ipaddress
 import json
+import os
 import signal
+import socket
 import sys
 import threading
 import time
@@ -36,6 +39,13 @@ MESH_LEASE_MS = 4000  # ms, lease a mesh router announces (zenoh: 10000): its li
 # routers close this long after the last word, so a cut between hosts shows as a partition
 # within ~4 s (robots behind it leave, then re-join once it is back) rather than racing the
 # restore; its clients detect a dead router as fast (keep-alives every lease / 4 = 1 s)
+# ms a mesh router's TCP socket to another host may hold unacknowledged data (TCP_USER_TIMEOUT)
+# before the kernel aborts it, the lease's length: zenoh closes an expired TLS link by flushing
+# it first, and with the far host cut off that flush waits for as long as TCP retransmits
+# (minutes). Meanwhile this router keeps the dead transport, takes the far router's new link
+# into it once the cut is over, and never re-declares its queryables and tokens to it: a robot
+# joining over there gets no answer (seen in the mesh cut test, with the link up again)
+LINK_UNACKED_MS = MESH_LEASE_MS
 LINK_POLL_S = 0.5  # s, how often the router looks at its links to other routers (for its log)
 # s a new link's line waits before it is published (stderr says it at once): the other side's
 # subscribers (a recorder over there) are declared over the link only just after it is up
@@ -80,6 +90,73 @@ def router_settings(args) -> dict[str, str]:
     return out
 
 
+def _loopback(addr) -> bool:
+    try:
+        ip = ipaddress.ip_address(addr[0].split("%", 1)[0])
+    except (ValueError, IndexError, AttributeError, TypeError):
+        return False
+    mapped = getattr(ip, "ipv4_mapped", None)  # ::ffff:127.0.0.1
+    return (mapped or ip).is_loopback
+
+
+class LinkSockets:
+    """Bounds how long each of this process's connected TCP sockets to another host (zenoh
+    opened them: accepted and connecting links; loopback ones and listeners are left alone) may
+    hold unacknowledged data: TCP_USER_TIMEOUT of LINK_UNACKED_MS, set through a duplicate of
+    the descriptor (zenoh has no setting for it). `poll()` looks at the sockets opened since
+    the last look (a socket not yet connected then is looked at again next time)."""
+
+    def __init__(self, unacked_ms: int = LINK_UNACKED_MS):
+        self.unacked_ms = int(unacked_ms)
+        self.seen: set[str] = set()  # socket inodes looked at
+        self.bounded = 0  # sockets given the bound
+
+    def poll(self) -> None:
+        try:
+            fds = os.listdir("/proc/self/fd")
+        except OSError:  # not Linux: nothing to do
+            return
+        now = set()
+        for name in fds:
+            try:
+                target = os.readlink(f"/proc/self/fd/{name}")
+            except OSError:
+                continue
+            if not target.startswith("socket:"):
+                continue
+            now.add(target)
+            if target in self.seen:
+                continue
+            verdict = self._bound(int(name))
+            if verdict is None:
+                now.discard(target)  # not connected yet: again next time
+            elif verdict:
+                self.bounded += 1
+        self.seen = now  # a closed socket's inode may come back: look at it again
+
+    def _bound(self, fd: int) -> bool | None:
+        """True: bounded; False: not a link to another host; None: not connected (yet)."""
+        try:
+            s = socket.socket(fileno=os.dup(fd))
+        except OSError:
+            return False
+        try:
+            if s.type != socket.SOCK_STREAM or s.family not in (socket.AF_INET, socket.AF_INET6):
+                return False
+            try:
+                far = s.getpeername()
+            except OSError:  # a listener (its setting would pass to local clients) or not yet connected
+                return None
+            if _loopback(far):
+                return False
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_USER_TIMEOUT, self.unacked_ms)
+            return True
+        except OSError:
+            return False
+        finally:
+            s.close()
+
+
 class LinkLog:
     """Prints each link to another router that comes up or goes (the mesh). With a run name
     (--run NAME, not '*') it also publishes the line on hunt/NAME/log/router, so the recordings
@@ -87,8 +164,9 @@ class LinkLog:
     only if it is this router's). A new link's line is published LINK_ANNOUNCE_DELAY_S after
     it was seen, so that it reaches the subscribers behind that link too."""
 
-    def __init__(self, session, run: str | None = None):
+    def __init__(self, session, run: str | None = None, sockets: LinkSockets | None = None):
         self.session, self.known, self.seq = session, set(), 0
+        self.sockets = sockets
         self.run = run if run and "*" not in run else None
         self._later: list[tuple[float, str, str]] = []  # (when, level, text) still to publish
         try:
@@ -116,6 +194,8 @@ class LinkLog:
             pass
 
     def poll(self) -> None:
+        if self.sockets is not None:
+            self.sockets.poll()
         if self._later:
             t = time.monotonic()
             due = [x for x in self._later if x[0] <= t]
@@ -241,7 +321,8 @@ def main(args) -> int:
     print(f"[router] listening on {', '.join(listen)}, {scope}{tls}{mesh}, {bounds}", file=sys.stderr, flush=True)
     if monitor is not None:
         monitor.attach(session)
-    links = LinkLog(session, args.run)
+    linking = bool(mesh_settings(connect, listen))  # a router that links to other hosts
+    links = LinkLog(session, args.run, LinkSockets() if linking else None)
     if getattr(args, "exit_after_run", False):
         status = RunWatch(session, args.run).wait(stop, links)
     else:
