@@ -39,7 +39,8 @@ RUN /opt/venv/bin/pip install -q $(cat /wheels/pip-args) --no-deps /src \
 # only uses a cache directory it can write to
 RUN mkdir -p /opt/numba-cache \
     && NUMBA_CACHE_DIR=/opt/numba-cache /opt/venv/bin/python -c \
-        'from agent import kernels; assert kernels.available(), kernels.why_not(); kernels.warm()'
+        'from agent import kernels; assert kernels.available(), kernels.why_not(); kernels.warm();'\
+'from world import physics; physics.prepare_kernel(); assert not physics.kernel_why_not()'
 
 FROM ${BASE_IMAGE}
 COPY --from=build /opt/venv /opt/venv

@@ -52,13 +52,23 @@ _OFF = ("0", "false", "no", "off")
 _state: dict = {}  # KERNELS once built; "ok"; "reason" why not
 
 
+def switched_off() -> str:
+    """'HUNT_JIT=0' (the variable as set) when the environment turns every compiled kernel off,
+    the robots' and the world's physics step alike; '' otherwise."""
+    if os.environ.get(ENV_JIT, "1").strip().lower() in _OFF:
+        return f"{ENV_JIT}={os.environ[ENV_JIT]}"
+    return ""
+
+
 def _load():
-    """Import numba and define the kernels, once (the world, router and recorder import this
-    module through agent.protocol and never pay for numba)."""
+    """Import numba and define the kernels, once (the router and recorder import this module
+    through agent.protocol and never pay for numba; the world loads it for its physics
+    kernel, world.physics.step_bodies_kernel, and decodes no Sense)."""
     if "ok" in _state:
         return _state["ok"]
-    if os.environ.get(ENV_JIT, "1").strip().lower() in _OFF:
-        _state.update(ok=False, reason=f"{ENV_JIT}={os.environ[ENV_JIT]}")
+    off = switched_off()
+    if off:
+        _state.update(ok=False, reason=off)
         return False
     try:
         from agent import _kernels_jit
@@ -94,7 +104,8 @@ def available() -> bool:
 def loaded() -> bool:
     """True when this process has already loaded the kernels (`available()` or `prepare()`
     ran and they are on); never imports numba. agent.protocol asks this, so that the world,
-    router and recorder, which decode with numpy, never load them."""
+    router and recorder, which decode with numpy, never load them (the world loads them for its
+    physics step; it decodes Actuate messages only, which have no receptions block)."""
     return _state.get("ok", False)
 
 

@@ -58,6 +58,9 @@ def pytest_configure(config):
     notice.start()
     try:
         _took, compiled = kernels.prepare()
+        from world import physics  # the world's compiled step (~2 s)
+
+        compiled = physics.prepare_kernel()[1] or compiled
     finally:
         notice.cancel()
     if compiled:

@@ -298,11 +298,20 @@ def test_hunt_jit_0_selects_the_reference_path_and_says_why():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60, check=True)
     ok, why, took = json.loads(out.stdout)
     assert ok is False and "HUNT_JIT=0" in why and took == 0.0
+    # the world's physics step too: it declines, says why, and the Python step runs
+    code = ("import json, numpy as np; from world import physics; from agent.params import RobotParams, TargetParams; "
+            "got = physics.step_bodies_kernel(np.zeros((1, 8)), np.zeros((1, 2)), np.ones(4), np.zeros(2), 0.05, "
+            "RobotParams(), TargetParams()); print(json.dumps([got is None, physics.kernel_why_not(), "
+            "physics.prepare_kernel()[0]]))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60, check=True)
+    declined, why, took = json.loads(out.stdout)
+    assert declined and "HUNT_JIT=0" in why and took == 0.0
 
 
 def test_the_world_side_never_imports_numba():
     """world, protocol and the recorder import agent.estimate (Reception) but must not pay
-    for numba's start-up."""
+    for numba's start-up on import (a world loads it when it serves a run: its physics step,
+    world.physics.prepare_kernel)."""
     code = "import sys, world.node, tools.recorder, agent.protocol; print('numba' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.strip() == "False"

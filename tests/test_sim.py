@@ -158,6 +158,52 @@ def test_world_step_bodies_is_rk4_of_the_agent_model():
         np.testing.assert_allclose(T1, T_ref, rtol=PHYSICS_TOL, atol=PHYSICS_TOL)
 
 
+def _random_bodies(rng, n, rp):
+    R = rng.normal(0.0, 4.0, (n, 8))
+    R[:, 7] = rng.uniform(-1.6, 1.6, n)
+    R[:, 7][rng.random(n) < 0.3] = rp.steer_limit * rng.choice([-1.0, 1.0])  # on a stop
+    return R, rng.normal(0.0, 2.0, (n, 2)), rng.normal(0.0, 4.0, 4), rng.normal(size=2)
+
+
+def test_the_compiled_physics_step_gives_the_same_floats_as_the_python_one():
+    """world.physics.step_bodies_kernel (world._physics_jit) = _step_bodies_lists exactly: the
+    cars' RK4 with the steering stop on tau1, the target's RK4 and its escape force, for 0 to
+    40 cars, cars pushing into the stop either way, a car on the target (NaN force) and an
+    infinite angle (NaN, as numpy's cos gives). It fails on any reordered operation."""
+    from world import physics
+
+    assert physics.kernel_why_not() == "", physics.kernel_why_not()
+    rng = np.random.default_rng(15)
+    rp, tp, dt = RobotParams(), TargetParams(), 0.05
+    for trial in range(400):
+        n = int(rng.integers(0, 41))
+        R, tau, T, w = _random_bodies(rng, n, rp)
+        if n and trial % 40 == 1:
+            R[0, 0], R[0, 2] = T[0], T[2]
+        if n and trial % 40 == 2:
+            R[-1, 4] = np.inf
+        got = physics.step_bodies_kernel(R, tau, T, w, dt, rp, tp)
+        with np.errstate(invalid="ignore"):
+            r_ref, t_ref = physics._step_bodies_lists(R.tolist(), T.tolist(), tau.tolist(), w.tolist(), dt, rp, tp)
+        assert got[0].shape == (n, 8)
+        assert got[0].tolist() == r_ref or np.array_equal(got[0], np.array(r_ref).reshape(n, 8), equal_nan=True), trial
+        assert got[1].tolist() == t_ref or np.array_equal(got[1], np.array(t_ref), equal_nan=True), trial
+
+
+def test_a_run_with_the_compiled_physics_step_equals_one_with_the_python_step(monkeypatch):
+    """The whole in-process hunt (12 robots, 20 s: contacts' and sensors' inputs included) is
+    the same array for array whichever physics step the world takes."""
+    from tools.scenario_files import load_scenario
+    from world import core
+
+    sc = load_scenario("hunt", robots=12, duration=20.0, seed=3)
+    fast = run(sc)
+    monkeypatch.setattr(core, "step_bodies_kernel", lambda *a, **k: None)
+    slow = run(sc)
+    for name in ARRAY_FIELDS:
+        assert np.array_equal(getattr(fast, name), getattr(slow, name), equal_nan=True), name
+
+
 def test_broadcast_torque_is_the_torque_the_world_applies():
     """Radio.tau (what teammates predict with, Eq 71) equals the world's applied torque."""
     sc = hunt_scenario(seed=2, duration_s=20.0)
@@ -233,6 +279,8 @@ def test_agent_never_imports_world_or_tools_and_zenoh_only_in_node():
 ALLOWED_FROM_AGENT = {"agent.model", "agent.params", "agent.protocol", "agent.estimate"}
 RECEPTION_NAMES = {"Reception", "Receptions", "NO_RECEPTIONS", "RECEPTION_FIELDS"}
 ALLOWED_IN_SHELL = {"agent.scenario", "agent.transport"}
+# and the compiled physics step follows the robots' kernel switch (HUNT_JIT), nothing else of it
+ALLOWED_SWITCH = ("physics.py", "agent.kernels", ("switched_off",))
 
 
 def test_world_uses_only_the_model_params_protocol_and_reception_from_agent():
@@ -244,6 +292,8 @@ def test_world_uses_only_the_model_params_protocol_and_reception_from_agent():
             if top(mod) == "tools":
                 violations.append((f.name, mod))
             if top(mod) != "agent" or mod == "agent":  # `from agent import x`: checked as agent.x
+                continue
+            if (f.name, mod, tuple(names)) == ALLOWED_SWITCH:
                 continue
             if mod not in ALLOWED_FROM_AGENT and not (f.name == "node.py" and mod in ALLOWED_IN_SHELL):
                 violations.append((f.name, mod))

@@ -26,7 +26,7 @@ from agent.estimate import NO_RECEPTIONS, RECEPTION_FIELDS, Receptions
 from agent.params import Scenario
 from agent.protocol import Radio, Sense
 from world import collide, sensors
-from world.physics import _step_bodies_lists
+from world.physics import _step_bodies_lists, step_bodies_kernel
 from world.target import _escape_force_xy, force_noise
 
 # spawn keys of the per-entity generators (SeedSequence(seed, spawn_key=...))
@@ -445,7 +445,12 @@ class World:
         # physics.step_bodies on the floats it would convert to
         before = [self.robots[i].tolist() for i in ids]
         target0 = self.target.tolist()
-        states, target = _step_bodies_lists(before, target0, taus, noise.tolist(), dt, rp, self.sc.target)
+        fast = step_bodies_kernel(np.array(before, dtype=float).reshape(-1, 8), np.array(taus, dtype=float).reshape(-1, 2),
+                                  np.array(target0), noise, dt, rp, self.sc.target)
+        if fast is not None:  # the same floats, compiled
+            states, target = fast[0].tolist(), fast[1].tolist()
+        else:
+            states, target = _step_bodies_lists(before, target0, taus, noise.tolist(), dt, rp, self.sc.target)
         clip = rp.steering_stop
         for n, X in enumerate(states):
             if clip and abs(X[7]) > rp.steer_limit:  # step_bodies' clip_steering, per robot

@@ -35,7 +35,7 @@ from agent import protocol as P
 from agent.params import Scenario
 from agent.scenario import scenario_to_dict
 from agent.transport import has_router, open_error, open_session
-from world import collide
+from world import collide, physics
 from world.core import World
 
 EXIT_OK = 0
@@ -435,6 +435,13 @@ class WorldNode:
         self._session = session
         run, sc, w = self.run, self.sc, self.world
         _LOG_SINK[:] = [(session, run)]
+        # the compiled physics step, before the robots may join: its first compile on a
+        # machine takes ~2 s, later processes load it from numba's cache
+        took, compiled = physics.prepare_kernel()
+        if compiled:
+            log(f"compiled the physics kernel in {took:.1f} s (cached for later runs)")
+        elif physics.kernel_why_not():
+            log(f"physics kernel off, stepping in Python: {physics.kernel_why_not()}")
         token = session.liveliness().declare_token(P.key_world(run, "alive"))
         decl = [
             session.declare_queryable(P.key_join(run, "*"), self._on_join),

@@ -10,6 +10,10 @@ on their own (`_rk4_car`) and the target's stages use the cars' stage positions:
 joint RK4 as `joint_derivative` stage by stage. The formulas are agent.model's and
 world.target's own (`model._coefficients_cs`, `model._rates_a`, `target._target_rates`,
 `target._escape_force_xy`), not a second copy.
+
+`step_bodies_kernel` is the same step compiled (world._physics_jit, numba; the same floats,
+tests/test_sim.py): the world's per-tick path when the kernels are on (agent.kernels:
+HUNT_JIT, numba importable), ~0.3 ms a tick at 32 robots in Python (issue 15).
 """
 
 from __future__ import annotations
@@ -103,6 +107,70 @@ def step_bodies(robots, target, tau, noise, dt: float, rp: RobotParams, tp: Targ
     if rp.steering_stop and any(abs(X[7]) > rp.steer_limit for X in r_new):
         r_out = model.clip_steering(r_out, rp)
     return r_out, np.array(t_new)
+
+
+_JIT: dict = {}  # "fn" once loaded (None: the kernels are off or failed to compile), "why"
+
+
+def _kernel():
+    if "fn" not in _JIT:
+        from agent.kernels import switched_off  # HUNT_JIT: the robots' switch, also the world's
+
+        fn, off = None, switched_off()
+        if off:
+            _JIT["why"] = off
+        else:
+            try:
+                from world._physics_jit import step_bodies as fn
+            except ImportError as exc:
+                _JIT["why"] = f"numba cannot be imported: {exc}"
+        _JIT["fn"] = fn
+    return _JIT["fn"]
+
+
+def kernel_why_not() -> str:
+    """Why `step_bodies_kernel` declines ('' when the compiled step runs)."""
+    return "" if _kernel() is not None else _JIT.get("why", "")
+
+
+def step_bodies_kernel(R: np.ndarray, TAU: np.ndarray, target: np.ndarray, noise: np.ndarray, dt: float,
+                       rp: RobotParams, tp: TargetParams):
+    """`_step_bodies_lists` compiled: R (N, 8) float64, TAU (N, 2), target (4,), noise (2,) ->
+    (R', target') arrays, the final clip_steering not applied. None when the kernels are off
+    (or the kernel failed to compile, which turns it off for the process): run the lists."""
+    fn = _kernel()
+    if fn is None:
+        return None
+    n = R.shape[0]
+    R_out, T_out, S = np.empty((n, 8)), np.empty(4), np.empty((2, 4, n))
+    m, d, k1 = model._constants(rp)
+    try:
+        fn(R, TAU, target, noise, float(dt), float(m), float(d), float(k1), bool(rp.steering_stop),
+           float(rp.steer_limit), float(tp.k_t), float(tp.c_t), float(tp.m_t), R_out, T_out, S[0], S[1])
+    except Exception as exc:
+        from numba.core.errors import NumbaError
+
+        if not isinstance(exc, NumbaError):
+            raise
+        _JIT.update(fn=None, why=f"the kernel failed to compile: {type(exc).__name__}: {str(exc)[:300]}")
+        return None
+    return R_out, T_out
+
+
+def prepare_kernel() -> tuple[float, bool]:
+    """Compile (or load from numba's cache) `step_bodies_kernel` now, so that no tick pays for
+    it: (seconds, compiled). (0.0, False) when the kernels are off."""
+    import time
+
+    from agent.params import RobotParams as RP, TargetParams as TP
+
+    fn = _kernel()
+    if fn is None:
+        return 0.0, False
+    misses = sum(fn.stats.cache_misses.values())
+    t0 = time.perf_counter()
+    step_bodies_kernel(np.zeros((1, 8)), np.zeros((1, 2)), np.ones(4), np.zeros(2), 0.05, RP(), TP())
+    return time.perf_counter() - t0, sum(fn.stats.cache_misses.values()) > misses
 
 
 def _step_bodies_lists(robots, target, tau, noise, dt: float, rp: RobotParams, tp: TargetParams):
