@@ -204,6 +204,27 @@ def test_a_run_with_the_compiled_physics_step_equals_one_with_the_python_step(mo
         assert np.array_equal(getattr(fast, name), getattr(slow, name), equal_nan=True), name
 
 
+def test_a_physics_kernel_numba_cannot_compile_turns_it_off_and_the_world_still_steps(monkeypatch):
+    """A compile failure (numba's error) is not a failed tick: the kernel declines from then on,
+    says why, and World.step takes the Python step (the same run)."""
+    from numba.core.errors import TypingError
+
+    from world import physics
+
+    def broken(*args):
+        raise TypingError("stand-in for a compile failure")
+
+    sc = hunt_scenario(seed=4, duration_s=2.0)
+    ref = run(sc)
+    physics._kernel()
+    monkeypatch.setitem(physics._JIT, "fn", broken)
+    got = run(sc)
+    assert "failed to compile" in physics.kernel_why_not()
+    assert physics.prepare_kernel() == (0.0, False)
+    for name in ARRAY_FIELDS:
+        assert np.array_equal(getattr(got, name), getattr(ref, name), equal_nan=True), name
+
+
 def test_broadcast_torque_is_the_torque_the_world_applies():
     """Radio.tau (what teammates predict with, Eq 71) equals the world's applied torque."""
     sc = hunt_scenario(seed=2, duration_s=20.0)

@@ -9,7 +9,8 @@ motion does not depend on the target or the other cars, so each car's four RK4 s
 on their own (`_rk4_car`) and the target's stages use the cars' stage positions: the same
 joint RK4 as `joint_derivative` stage by stage. The formulas are agent.model's and
 world.target's own (`model._coefficients_cs`, `model._rates_a`, `target._target_rates`,
-`target._escape_force_xy`), not a second copy.
+`target._escape_force_xy`), not a second copy; the compiled step below spells them out once
+more, held to these by an exact test.
 
 `step_bodies_kernel` is the same step compiled (world._physics_jit, numba; the same floats,
 tests/test_sim.py): the world's per-tick path when the kernels are on (agent.kernels:
@@ -169,7 +170,8 @@ def prepare_kernel() -> tuple[float, bool]:
         return 0.0, False
     misses = sum(fn.stats.cache_misses.values())
     t0 = time.perf_counter()
-    step_bodies_kernel(np.zeros((1, 8)), np.zeros((1, 2)), np.ones(4), np.zeros(2), 0.05, RP(), TP())
+    if step_bodies_kernel(np.zeros((1, 8)), np.zeros((1, 2)), np.ones(4), np.zeros(2), 0.05, RP(), TP()) is None:
+        return 0.0, False  # it failed to compile: off for this process, kernel_why_not says why
     return time.perf_counter() - t0, sum(fn.stats.cache_misses.values()) > misses
 
 
