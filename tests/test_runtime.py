@@ -845,3 +845,17 @@ def test_the_launcher_builds_its_summary_without_holding_every_message():
     print(f"\n[collector] {len(truths)} truth + {len(ests)} estimates: peak {peak / 1e6:.1f} MB, arrays {arrays / 1e6:.1f} MB")
     assert peak < BUILD_PEAK_FACTOR * arrays + SPOOL_CHUNK_MARGIN_B, (peak, arrays)
     c.close()
+
+
+def test_hunt_up_warns_when_its_recorder_shed_messages():
+    """The summary's shed count is easy to miss: hunt up says it in a line of its own, with
+    the count and what to do; nothing when the recorder shed nothing or left no end record."""
+    from tools.launcher import recorder_warning
+
+    assert recorder_warning(None, "lockstep") is None  # no end record (a cut-short file)
+    assert recorder_warning({"shed": 0, "max_lag_s": 0.01}, "lockstep") is None
+    line = recorder_warning({"shed": 162740, "max_lag_s": 1.04}, "lockstep")
+    assert line.startswith("hunt up: warning: the recorder shed 162740 messages") and "outran it" in line
+    assert "--clock realtime" in line
+    line = recorder_warning({"shed": 7, "max_lag_s": 1.0}, "realtime")
+    assert "shed 7 messages" in line and "could not keep up" in line and "outran" not in line

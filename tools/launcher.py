@@ -119,6 +119,19 @@ def recorder_counts(path: str) -> dict | None:
         return None
 
 
+def recorder_warning(load: dict | None, clock: str) -> str | None:
+    """The line `hunt up` prints when its recorder shed messages (None when it shed none):
+    the summary's count alone is easy to miss, and a fast lockstep run outruns the recorder
+    (a 32-robot lockstep run at ~57 ticks/s shed half its messages, docs/BENCHMARKS.md)."""
+    if not load or not load.get("shed"):
+        return None
+    why = ("a lockstep run does not wait for the recorder, and this one outran it" if clock == "lockstep"
+           else "it could not keep up")
+    return (f"hunt up: warning: the recorder shed {load['shed']} messages its backlog had no room for "
+            f"({why}; its line above counts them by family, the world's truth and clock go last); "
+            f"a slower run (--clock realtime, fewer robots) leaves it room")
+
+
 class Children:
     """Every process the launcher started, ended by PID (never anything else)."""
 
@@ -835,6 +848,9 @@ def up(args, sc: Scenario, status=None) -> tuple[int, RunLog | None, dict]:
                          else None},
             "recording": record if recorder is not None and recorder.returncode == 0 else None,
         }
+        warning = recorder_warning(extra["messages"]["recorder"], args.clock)
+        if warning:
+            print(warning, file=sys.stderr, flush=True)
         return status, log, extra
     except LaunchError as exc:
         print(f"hunt: error: {exc}", file=sys.stderr, flush=True)
