@@ -137,8 +137,13 @@ class LinkSockets:
     def _bound(self, fd: int) -> bool | None:
         """True: bounded; False: not a link to another host; None: not connected (yet)."""
         try:
-            s = socket.socket(fileno=os.dup(fd))
-        except OSError:
+            dup = os.dup(fd)
+        except OSError:  # closed meanwhile
+            return False
+        try:
+            s = socket.socket(fileno=dup)
+        except OSError:  # a socket Python cannot wrap: not one of zenoh's links
+            os.close(dup)  # (or every poll would leak a descriptor)
             return False
         try:
             if s.type != socket.SOCK_STREAM or s.family not in (socket.AF_INET, socket.AF_INET6):
